@@ -1,0 +1,14 @@
+# Timing and convergence of one MPC cycle.
+std_msgs/Header header
+uint64 cycle
+uint8 stage                 # TaskStatus.STAGE_*
+float64 iteration_time      # s, whole optimiser iteration
+float64 derivative_time     # s, finite-difference dynamics derivatives
+float64 backward_pass_time  # s
+float64 rollout_time        # s, forward rollouts and line search
+float64 cost                # total cost of the accepted trajectory
+float64 cost_reduction      # previous cost minus accepted cost
+float64 step_size           # accepted line-search step
+float64 regularization      # current Levenberg-Marquardt regulariser
+float64 replan_rate         # Hz, trajectories published per second (moving average)
+uint32 derivative_interval  # derivatives computed every k-th step

@@ -1,0 +1,1 @@
+"""Physics-informed placement planner, served as /plan_placement."""

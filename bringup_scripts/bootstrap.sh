@@ -20,9 +20,9 @@ is_python312() { [[ -n "$1" ]] && "$1" -c 'import sys; sys.exit(sys.version_info
 
 find_python312() {
   local candidate
+  # PYTHON= first, then PATH, then pyenv's versions (its shims fail for unselected versions).
   for candidate in "${PYTHON:-}" "$(command -v python3.12 || true)" \
-      "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python /root/.pyenv/versions/3.12*/bin/python \
-      /usr/local/bin/python3.12 /usr/bin/python3.12 "$(command -v python3 || true)"; do
+      "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python "$(command -v python3 || true)"; do
     if is_python312 "$candidate"; then echo "$candidate"; return 0; fi
   done
   return 1
@@ -99,3 +99,4 @@ if ! stamp_ok pkgs "$pkgs_hash"; then
   done
   stamp_set pkgs "$pkgs_hash"
 fi
+touch "$venv/COLCON_IGNORE"  # colcon must not crawl the venv's linked share folders

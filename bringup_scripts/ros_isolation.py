@@ -1,0 +1,121 @@
+"""Keep ROS 2 traffic on this machine and apart from other runs, and manage node processes.
+
+Every script and test of PackItIn goes through this module before it creates a ROS context or
+starts a node process: discovery is limited to localhost, and each run gets its own random
+ROS_DOMAIN_ID so parallel runs (tests, benchmark workers) never see each other.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# Fast DDS computes its ports from the domain id; 1..101 stays clear of the ephemeral port range.
+DOMAIN_ID_RANGE = (1, 101)
+
+
+def random_domain_id() -> int:
+    return random.SystemRandom().randint(*DOMAIN_ID_RANGE)
+
+
+def isolated_ros_env(base: dict | None = None, domain_id: int | None = None) -> dict:
+    """A copy of base (default os.environ) with localhost-only discovery and a domain id."""
+    env = dict(os.environ if base is None else base)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated, and it conflicts with the range above
+    env["ROS_DOMAIN_ID"] = str(random_domain_id() if domain_id is None else domain_id)
+    # ament_index lookups (package share folders) need the prefix the packages are installed in.
+    prefixes = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if sys.prefix not in prefixes:
+        prefixes.insert(0, sys.prefix)
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join(prefixes)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def isolate_this_process(domain_id: int | None = None) -> int:
+    """Apply isolated_ros_env to this process (before rclpy.init); returns the domain id."""
+    env = isolated_ros_env(domain_id=domain_id)
+    for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "AMENT_PREFIX_PATH"):
+        os.environ[key] = env[key]
+    os.environ.pop("ROS_LOCALHOST_ONLY", None)
+    return int(env["ROS_DOMAIN_ID"])
+
+
+class NodeProcesses:
+    """Node processes started in their own process groups, all stopped by stop_all().
+
+    Each process writes its output to <log_dir>/<name>.log. Use as a context manager so the
+    processes are killed even when the caller fails.
+    """
+
+    def __init__(self, env: dict, log_dir: Path):
+        self.env = env
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        if name in self._procs:
+            raise ValueError(f"a process named {name!r} is already running")
+        log = open(self.log_dir / f"{name}.log", "wb")
+        proc = subprocess.Popen(
+            argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True)  # own process group: children die with it
+        log.close()
+        self._procs[name] = proc
+        return proc
+
+    def log_text(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def all_logs(self) -> str:
+        """Every process log of this group, each under a header line."""
+        return "\n".join(f"--- {path.stem} ---\n{path.read_text(errors='replace')}"
+                         for path in sorted(self.log_dir.glob("*.log")))
+
+    def stop(self, name: str, sig: int = signal.SIGINT, timeout: float = 5.0) -> int | None:
+        """Stop one process: sig first (SIGINT lets rclpy shut down), then SIGKILL."""
+        proc = self._procs.pop(name)
+        if proc.poll() is None:
+            _signal_group(proc, sig)
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                _signal_group(proc, signal.SIGKILL)
+                proc.wait()
+        else:
+            _signal_group(proc, signal.SIGKILL)  # the leader is gone; its children may not be
+        return proc.returncode
+
+    def stop_all(self, timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        for proc in self._procs.values():
+            if proc.poll() is None:
+                _signal_group(proc, signal.SIGINT)
+        for name in list(self._procs):
+            proc = self._procs[name]
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+            self.stop(name, signal.SIGKILL, timeout=1.0)
+
+    def __enter__(self) -> NodeProcesses:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_all()
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass

@@ -1,0 +1,78 @@
+"""The test harness itself: isolation settings, and processes that are always cleaned up."""
+
+import os
+import signal
+import sys
+import time
+
+import ros_isolation
+from std_msgs.msg import String
+
+
+def test_this_run_is_isolated():
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    domain = int(os.environ["ROS_DOMAIN_ID"])
+    assert ros_isolation.DOMAIN_ID_RANGE[0] <= domain <= ros_isolation.DOMAIN_ID_RANGE[1]
+
+
+def test_isolated_env_overrides_the_callers_discovery_settings():
+    env = ros_isolation.isolated_ros_env(
+        {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_LOCALHOST_ONLY": "0"}, domain_id=17)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert env["ROS_DOMAIN_ID"] == "17"
+    assert "ROS_LOCALHOST_ONLY" not in env
+    assert sys.prefix in env["AMENT_PREFIX_PATH"].split(os.pathsep)
+
+
+def test_in_process_graph_delivers_messages(in_process_graph):
+    received = []
+    listener = in_process_graph.create_node("listener")
+    listener.create_subscription(String, "chatter", lambda m: received.append(m.data), 10)
+    talker = in_process_graph.create_node("talker")
+    publisher = talker.create_publisher(String, "chatter", 10)
+    in_process_graph.wait_for(lambda: publisher.get_subscription_count() > 0, 10, "discovery")
+    publisher.publish(String(data="hello"))
+    in_process_graph.wait_for(lambda: received, 10, "the message")
+    assert received == ["hello"]
+
+
+def test_node_processes_are_killed_with_their_children(tmp_path):
+    """A process that ignores SIGINT, and its child, are both gone after stop_all."""
+    script = ("import signal, subprocess, sys, time\n"
+              "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+              "child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+              "print(child.pid, flush=True)\n"
+              "time.sleep(60)\n")
+    processes = ros_isolation.NodeProcesses(ros_isolation.isolated_ros_env(), tmp_path)
+    with processes:
+        leader = processes.start("stubborn", [sys.executable, "-c", script])
+        deadline = time.monotonic() + 10
+        while not processes.log_text("stubborn").strip():
+            assert time.monotonic() < deadline, "the test process did not start its child"
+            time.sleep(0.05)
+        child_pid = int(processes.log_text("stubborn").split()[0])
+    assert leader.poll() is not None
+    deadline = time.monotonic() + 5
+    while _is_running(child_pid):
+        assert time.monotonic() < deadline, "the child of a stopped process is still running"
+        time.sleep(0.05)
+
+
+def _is_running(pid: int) -> bool:
+    """True unless the process is gone or a zombie (dead, waiting for its parent to reap it)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            state = stat.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
+def test_stop_returns_the_exit_code_of_a_clean_shutdown(tmp_path):
+    processes = ros_isolation.NodeProcesses(ros_isolation.isolated_ros_env(), tmp_path)
+    with processes:
+        processes.start("sleeper", [sys.executable, "-c",
+                                    "import time\ntry:\n time.sleep(60)\n"
+                                    "except KeyboardInterrupt:\n raise SystemExit(3)"])
+        time.sleep(0.5)
+        assert processes.stop("sleeper", signal.SIGINT) == 3

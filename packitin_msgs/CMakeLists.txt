@@ -48,6 +48,7 @@ set(msg_files
   "msg/PumpState.msg"
   "msg/TaskStatus.msg"
   "msg/MpcDiagnostics.msg"
+  "msg/RobotStatus.msg"
 )
 set(srv_files
   "srv/PlanPlacement.srv"

@@ -9,6 +9,15 @@
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>packitin_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>trajectory_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
+  <!-- mujoco has no rosdep key: pip install mujoco (see the README) -->
 
   <test_depend>python3-pytest</test_depend>
 

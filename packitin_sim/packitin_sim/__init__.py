@@ -1,1 +1,8 @@
-"""MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system; scene and world-model building reused by the other packages."""
+"""MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system; scene
+and world-model building reused by the other packages."""
+
+import os
+
+# Renders work headless (no display on robots' PCs, CI or servers): MuJoCo picks its OpenGL
+# backend when it is first imported, so choose EGL before anyone imports it.
+os.environ.setdefault("MUJOCO_GL", "egl")

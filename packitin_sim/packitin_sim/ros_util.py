@@ -1,0 +1,102 @@
+"""Small ROS helpers every PackItIn node uses: parameters with descriptors, conversions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Pose
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+
+
+def declare(node: Node, name: str, default, description: str, *, read_only: bool = False,
+            low: float | None = None, high: float | None = None, choices: tuple = ()):
+    """Declare a parameter with a descriptor (shown by `ros2 param describe`); returns its value.
+
+    low/high become a range constraint for numbers; choices are listed in the constraint text
+    and checked here, so a bad YAML value fails at start-up with a clear message.
+    """
+    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if choices:
+        descriptor.additional_constraints = "one of: " + ", ".join(map(str, choices))
+    if low is not None and high is not None:
+        if isinstance(default, bool):
+            pass
+        elif isinstance(default, int):
+            descriptor.integer_range = [IntegerRange(from_value=int(low), to_value=int(high))]
+        elif isinstance(default, float):
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(low),
+                                                                  to_value=float(high))]
+    value = node.declare_parameter(name, default, descriptor).value
+    if choices and value not in choices:
+        raise ValueError(f"parameter {name}={value!r} must be one of {list(choices)}")
+    return value
+
+
+def to_time(seconds: float) -> Time:
+    sec = math.floor(seconds)
+    return Time(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+
+
+def from_time(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def set_stamp(stamp: Time, seconds: float) -> None:
+    """Write seconds into an existing Time (cheaper than building one)."""
+    sec = math.floor(seconds)
+    stamp.sec, stamp.nanosec = int(sec), int((seconds - sec) * 1e9) % 1_000_000_000
+
+
+def set_xyz(vector, values) -> None:
+    """Write three floats into a Vector3 / Point-like message in place."""
+    vector.x, vector.y, vector.z = float(values[0]), float(values[1]), float(values[2])
+
+
+def set_pose(pose: Pose, pos, quat) -> None:
+    """Write a position and a MuJoCo quaternion (w, x, y, z) into an existing Pose."""
+    set_xyz(pose.position, pos)
+    o = pose.orientation
+    o.w, o.x, o.y, o.z = float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])
+
+
+def to_pose(pos, quat) -> Pose:
+    """A Pose from a position and a MuJoCo quaternion (w, x, y, z)."""
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in pos)
+    pose.orientation.w, pose.orientation.x, pose.orientation.y, pose.orientation.z = (
+        float(v) for v in quat)
+    return pose
+
+
+def from_pose(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """(pos, quat w, x, y, z) of a Pose."""
+    p, o = pose.position, pose.orientation
+    return np.array([p.x, p.y, p.z]), np.array([o.w, o.x, o.y, o.z])
+
+
+def object_description(spec, pos=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0)):
+    """An ObjectDescription message from a catalogue ObjectSpec."""
+    from packitin_msgs.msg import ObjectDescription
+
+    shape = ObjectDescription.SHAPE_BOX if spec.shape == "box" else ObjectDescription.SHAPE_CYLINDER
+    return ObjectDescription(name=spec.name, shape=shape, size=[float(s) for s in spec.size_xyz],
+                             mass=float(spec.mass), friction=float(spec.friction),
+                             pose=to_pose(pos, quat))
+
+
+def scene_description(scene, source_file: str = ""):
+    """A SceneDescription message of a Scene (the nominal one: what the models know)."""
+    from packitin_msgs.msg import SceneDescription
+
+    container = scene.container
+    msg = SceneDescription(scene_id=scene.scene_id, seed=-1 if scene.seed is None else scene.seed,
+                           source_file=source_file, h_max=float(container.h_max))
+    msg.container_pose = to_pose(container.pos, container.quat)
+    msg.container_size = [float(s) for s in container.size]
+    msg.object_to_pack = object_description(scene.object_to_pack_spec)
+    msg.objects = [object_description(scene.spec(p.name), p.pos, p.quat)
+                   for p in scene.placed_objects]
+    return msg

@@ -1,0 +1,69 @@
+"""Emulated OptiTrack: bodies hidden by the robot or the held object are reported invalid."""
+
+import numpy as np
+from sim_scenes import catalogue_object, hand_built_scene
+
+from packitin_sim.mocap import MocapSystem, default_camera_positions
+from packitin_sim.world import World, WorldOptions
+
+
+def mocap_of(world, cameras, **kwargs):
+    tracked = [*world.object_names, world.held_name]
+    occluders = [*world.robot_body_names, world.held_name]
+    return MocapSystem(world.model, tracked, occluders, cameras, **kwargs)
+
+
+def world_with_can_under_the_held_object():
+    # At HOME the held carton hangs above (0.5, 0); the tuna can stands right under it, the
+    # soup can in the open.
+    scene = hand_built_scene([(catalogue_object("tuna_can"), (0.5, 0.0)),
+                              (catalogue_object("soup_can"), (0.62, 0.09))])
+    return World(scene, WorldOptions())
+
+
+def test_a_body_hidden_behind_the_held_object_from_every_camera_is_invalid():
+    world = world_with_can_under_the_held_object()
+    # Three cameras high above the work area: every line of sight to the tuna can passes
+    # through the carton held above it.
+    overhead = np.array([[0.49, 0.0, 2.5], [0.51, 0.01, 2.5], [0.5, -0.01, 2.5]])
+    readings = {r.name: r for r in mocap_of(world, overhead).read(world.data)}
+    assert not readings["tuna_can"].valid
+    assert readings["soup_can"].valid
+    assert not readings["passata"].valid  # the arm and pump above it hide the carton too
+    np.testing.assert_allclose(readings["soup_can"].pos, world.object_pose("soup_can")[0])
+
+
+def test_a_body_seen_by_any_one_camera_is_valid():
+    world = world_with_can_under_the_held_object()
+    overhead = np.array([[0.5, 0.0, 2.5]])
+    # A camera low at the side sees the tuna can under the carton.
+    side = np.array([[0.5, -1.5, 0.3]])
+    assert not mocap_of(world, overhead).read(world.data)[0].valid
+    assert mocap_of(world, np.vstack([overhead, side])).read(world.data)[0].valid
+    # The default ring of cameras sees everything at HOME.
+    ring = default_camera_positions(np.array(world.scene.container.pos))
+    assert all(r.valid for r in mocap_of(world, ring).read(world.data))
+
+
+def test_an_invalid_body_keeps_its_last_seen_pose():
+    world = world_with_can_under_the_held_object()
+    overhead = np.array([[0.5, 0.0, 2.5]])
+    mocap = mocap_of(world, overhead, occlusion=False)
+    seen = mocap.read(world.data)[0]
+    mocap.occlusion = True
+    world.data.qpos[world.object_qpos[0]] += 0.01  # it moves while hidden
+    hidden = mocap.read(world.data)[0]
+    assert seen.valid and not hidden.valid
+    np.testing.assert_array_equal(hidden.pos, seen.pos)
+
+
+def test_noise_is_seeded_and_of_the_configured_size():
+    world = world_with_can_under_the_held_object()
+    ring = default_camera_positions(np.array(world.scene.container.pos))
+    reads = []
+    for _ in range(2):
+        mocap = mocap_of(world, ring, position_noise=0.002, seed=3)
+        reads.append(np.array([mocap.read(world.data)[1].pos for _ in range(400)]))
+    np.testing.assert_array_equal(reads[0], reads[1])
+    error = reads[0] - world.object_pose("soup_can")[0]
+    assert 0.0015 < error.std() < 0.0025

@@ -28,6 +28,7 @@ import ros_isolation  # noqa: E402
 ros_isolation.isolate_this_process()
 
 import rclpy  # noqa: E402
+from rclpy._rclpy_pybind11 import RCLError  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 
 
@@ -46,6 +47,9 @@ class InProcessGraph:
             self.executor.spin()
         except (rclpy.executors.ExternalShutdownException, rclpy.executors.ShutdownException):
             pass
+        except RCLError:  # the context was shut down between two waits: the normal way out
+            if self.context.ok():
+                raise
 
     def add(self, node):
         self._nodes.append(node)
@@ -72,11 +76,13 @@ class InProcessGraph:
         return future.result()
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5.0)
-        for node in self._nodes:
-            node.destroy_node()
+        # Stop spinning first (shutting the context down ends spin()), so that no callback
+        # runs while the nodes and the executor are destroyed.
         self.context.try_shutdown()
         self._thread.join(timeout=5.0)
+        for node in self._nodes:
+            node.destroy_node()
+        self.executor.shutdown(timeout_sec=5.0)
 
 
 def _init_context(domain_id: int | None = None) -> rclpy.Context:

@@ -14,7 +14,10 @@ setup(
     zip_safe=True,
     maintainer="PackItIn maintainers",
     maintainer_email="maintainers@packitin.dev",
-    description="Physics-aware object state estimation: mocap poses when an object is seen, physics predictions when it is hidden.",
+    description=(
+        "Physics-aware object state estimation: mocap poses when an object is "
+        "seen, physics predictions when it is hidden."
+    ),
     license="Apache-2.0",
     entry_points={"console_scripts": []},
 )

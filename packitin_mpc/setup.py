@@ -14,7 +14,10 @@ setup(
     zip_safe=True,
     maintainer="PackItIn maintainers",
     maintainer_email="maintainers@packitin.dev",
-    description="Contact-aware iLQR over MuJoCo in an asynchronous MPC, through the PRE-PACK, INSERT and FINE-TUNE stages.",
+    description=(
+        "Contact-aware iLQR over MuJoCo in an asynchronous MPC, through the "
+        "PRE-PACK, INSERT and FINE-TUNE stages."
+    ),
     license="Apache-2.0",
     entry_points={"console_scripts": []},
 )

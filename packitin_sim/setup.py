@@ -15,7 +15,11 @@ setup(
     zip_safe=True,
     maintainer="PackItIn maintainers",
     maintainer_email="maintainers@packitin.dev",
-    description="MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system; scene and world-model building reused by the other packages.",
+    description=(
+        "MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack "
+        "mocap system; scene and world-model building reused by the other "
+        "packages."
+    ),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [

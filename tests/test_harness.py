@@ -5,8 +5,9 @@ import signal
 import sys
 import time
 
-import ros_isolation
 from std_msgs.msg import String
+
+import ros_isolation
 
 
 def test_this_run_is_isolated():

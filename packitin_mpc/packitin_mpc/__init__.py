@@ -1,1 +1,2 @@
-"""Contact-aware iLQR over MuJoCo in an asynchronous MPC, through the PRE-PACK, INSERT and FINE-TUNE stages."""
+"""Contact-aware iLQR over MuJoCo in an asynchronous MPC, through the PRE-PACK, INSERT and
+FINE-TUNE stages."""

@@ -11,6 +11,7 @@ Run: ros2 run packitin_sim packitin_hardware --ros-args --params-file <share>/co
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ import mujoco
 import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -135,6 +137,11 @@ class HardwareNode(Node):
             mocap_seed=p("mocap.seed", 0, "seed of the mocap noise", low=0, high=2**31 - 1),
             output_dir=p("render.output_dir", "out/renders", "folder of renders without a path"),
         )
+        # The physics thread releases the GIL in every mj_step and publish; with Python's default
+        # 5 ms switch interval, busy executor threads in the same process (in-process graphs)
+        # then starve it to a few percent of real time. 0.1 ms keeps the 1 kHz loop fed.
+        if sys.getswitchinterval() > 2e-4:
+            sys.setswitchinterval(1e-4)
         self._lock = threading.RLock()
         self._wake = threading.Event()
         self.paused = bool(self.params["start_paused"])
@@ -227,6 +234,14 @@ class HardwareNode(Node):
 
     # ---- physics thread ------------------------------------------------------------------------
     def _physics_loop(self) -> None:
+        try:
+            self._run_physics()
+        except RCLError:
+            if rclpy.ok(context=self.context):
+                raise
+            # The context was shut down while publishing: the node is going away.
+
+    def _run_physics(self) -> None:
         wall_start, sim_start = time.monotonic(), None
         rtf_wall, rtf_sim = time.monotonic(), 0.0
         last_republish = 0.0

@@ -5,7 +5,6 @@ import math
 import mujoco
 import numpy as np
 import pytest
-from sim_scenes import catalogue_object, hand_built_scene
 
 from packitin_sim import panda
 from packitin_sim.catalogue import ObjectSpec
@@ -17,6 +16,8 @@ from packitin_sim.emulator import (
     Emulator,
 )
 from packitin_sim.world import SuctionLimits, World, WorldOptions
+
+from sim_scenes import catalogue_object, hand_built_scene
 
 NAMES = list(panda.JOINT_NAMES)
 

@@ -1,10 +1,11 @@
 """Emulated OptiTrack: bodies hidden by the robot or the held object are reported invalid."""
 
 import numpy as np
-from sim_scenes import catalogue_object, hand_built_scene
 
 from packitin_sim.mocap import MocapSystem, default_camera_positions
 from packitin_sim.world import World, WorldOptions
+
+from sim_scenes import catalogue_object, hand_built_scene
 
 
 def mocap_of(world, cameras, **kwargs):

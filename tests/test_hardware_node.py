@@ -1,0 +1,202 @@
+"""The MuJoCo hardware node over real DDS: state out, commands in, services, bad input."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Duration
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from packitin_msgs.msg import MocapFrame, ObjectStateArray, PumpState, RobotStatus, SceneDescription
+from packitin_msgs.srv import RenderImage, ResetScene, SetPump, SetSpeedFactor, StepSimulation
+from packitin_sim import panda
+from packitin_sim.hardware_node import HardwareNode
+
+NAMES = list(panda.JOINT_NAMES)
+
+
+class Probe:
+    """Latest message of each hardware topic, and clients of its services."""
+
+    def __init__(self, graph):
+        self.graph = graph
+        self.node = graph.create_node("probe")
+        self.latest = {}
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        for topic, kind, qos in (("/joint_states", JointState, 10), ("/clock", Clock, 10),
+                                 ("/mocap/frames", MocapFrame, 10),
+                                 ("/ground_truth/objects", ObjectStateArray, 10),
+                                 ("/pump/state", PumpState, 10),
+                                 ("/robot_status", RobotStatus, 10),
+                                 ("/scene", SceneDescription, latched)):
+            self.node.create_subscription(kind, topic, self._store(topic), qos)
+        self.trajectory = self.node.create_publisher(JointTrajectory, "/joint_trajectory", 10)
+
+    def _store(self, topic):
+        return lambda msg: self.latest.__setitem__(topic, msg)
+
+    def wait(self, topic, predicate=lambda m: True, timeout=20.0):
+        self.graph.wait_for(lambda: topic in self.latest and predicate(self.latest[topic]),
+                            timeout, f"a message on {topic}")
+        return self.latest[topic]
+
+    def q(self) -> np.ndarray:
+        return np.array(self.wait("/joint_states").position)
+
+    def sim_time(self) -> float:
+        stamp = self.wait("/clock").clock
+        return stamp.sec + stamp.nanosec * 1e-9
+
+    def call(self, kind, name, request):
+        client = self.node.create_client(kind, name)
+        return self.graph.call(client, request, timeout=20.0)
+
+    def send(self, names, positions_list, times, stamp_now=True):
+        msg = JointTrajectory(joint_names=list(names))
+        for positions, t in zip(positions_list, times, strict=True):
+            msg.points.append(JointTrajectoryPoint(
+                positions=[float(v) for v in positions],
+                time_from_start=Duration(sec=int(t), nanosec=int((t % 1) * 1e9))))
+        self.trajectory.publish(msg)
+
+
+@pytest.fixture
+def hardware(in_process_graph):
+    node = in_process_graph.add(HardwareNode(
+        context=in_process_graph.context,
+        parameter_overrides=[Parameter("scene_seed", value=3),
+                             Parameter("controller.command_timeout", value=5.0)]))
+    probe = Probe(in_process_graph)
+    probe.wait("/joint_states")
+    return node, probe
+
+
+def test_publishes_state_with_franka_names_and_sim_time(hardware):
+    node, probe = hardware
+    joints = probe.wait("/joint_states")
+    assert list(joints.name) == NAMES
+    np.testing.assert_allclose(joints.position, panda.HOME_QPOS, atol=1e-3)
+    t0 = probe.sim_time()
+    probe.wait("/clock", lambda m: m.clock.sec + m.clock.nanosec * 1e-9 > t0 + 0.2)
+    frame = probe.wait("/mocap/frames")
+    assert {b.name for b in frame.bodies} == {*node.world.object_names, "passata"}
+    truth = probe.wait("/ground_truth/objects")
+    assert len(truth.objects) == len(frame.bodies)
+    scene = probe.wait("/scene")
+    assert scene.seed == 3 and len(scene.objects) == len(node.world.object_names)
+    assert probe.wait("/pump/state").state == PumpState.STATE_HOLDING
+
+
+def test_tracks_a_trajectory(hardware):
+    _, probe = hardware
+    target = panda.HOME_QPOS + np.array([0.2, 0.1, 0.0, 0.1, 0.0, -0.1, 0.3])
+    probe.send(NAMES, [panda.HOME_QPOS, target], [0.0, 1.0])
+    probe.wait("/robot_status", lambda m: m.mode == RobotStatus.MODE_TRACKING)
+    # Within 20 mrad: joint friction (up to 1.2 Nm) against the PD gains leaves a small offset.
+    probe.graph.wait_for(lambda: np.abs(probe.q() - target).max() < 0.02, 30,
+                         "the arm to reach the target")
+
+
+@pytest.mark.parametrize("names, positions, why", [
+    (NAMES[:6] + ["fr3_joint7"], panda.HOME_QPOS + 0.3, "unknown joint name"),
+    (NAMES, (panda.HOME_QPOS + 0.3)[:6], "wrong length"),
+    (NAMES, np.r_[math.nan, panda.HOME_QPOS[1:]], "NaN"),
+    (NAMES, np.r_[4.0, panda.HOME_QPOS[1:]], "beyond the joint limit"),
+])
+def test_malformed_trajectories_are_rejected_and_the_robot_holds(hardware, names, positions,
+                                                                 why):
+    node, probe = hardware
+    q0 = probe.q()
+    probe.send(names, [positions], [0.5])
+    time.sleep(1.0)
+    assert np.abs(probe.q() - q0).max() < 1e-3, why
+    assert node._rejections >= 1, why
+    assert probe.wait("/robot_status").mode == RobotStatus.MODE_HOLDING
+    # Still alive and obeying good commands.
+    target = panda.HOME_QPOS + 0.05
+    probe.send(NAMES, [target], [0.5])
+    probe.graph.wait_for(lambda: np.abs(probe.q() - target).max() < 0.02, 30,
+                         "a valid command after the rejected one")
+
+
+def test_pause_and_step(hardware):
+    _, probe = hardware
+    assert probe.call(SetBool, "/hardware/pause", SetBool.Request(data=True)).success
+    refused = probe.call(SetSpeedFactor, "/hardware/set_speed_factor",
+                         SetSpeedFactor.Request(speed_factor=-1.0))
+    assert not refused.success and ">= 0" in refused.message
+    t0 = probe.sim_time()
+    time.sleep(0.5)
+    assert probe.sim_time() - t0 < 1e-6  # paused: time stands still
+    stepped = probe.call(StepSimulation, "/hardware/step", StepSimulation.Request(steps=250))
+    assert stepped.success
+    t1 = stepped.sim_time.sec + stepped.sim_time.nanosec * 1e-9
+    assert t1 - t0 == pytest.approx(0.25, abs=2e-3)
+    assert probe.call(SetBool, "/hardware/pause", SetBool.Request(data=False)).success
+    probe.wait("/clock", lambda m: m.clock.sec + m.clock.nanosec * 1e-9 > t1 + 0.1)
+
+
+def test_reset_to_another_scene_and_refusal_of_a_bad_file(hardware, tmp_path):
+    node, probe = hardware
+    response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(seed=5))
+    assert response.success and response.scene.seed == 5
+    probe.wait("/scene", lambda m: m.seed == 5)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("format: nonsense\n")
+    response = probe.call(ResetScene, "/hardware/reset",
+                          ResetScene.Request(scene_file=str(bad)))
+    assert not response.success and "scene unchanged" in response.message
+    assert node.scene.seed == 5
+    saved = node.scene.save(tmp_path / "scene.yaml")
+    response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(scene_file=str(saved)))
+    assert response.success and response.scene.source_file == str(saved)
+
+
+def test_pump_drop_off_and_a_wrong_object(hardware):
+    _, probe = hardware
+    wrong = probe.call(SetPump, "/pump/set", SetPump.Request(
+        command=SetPump.Request.COMMAND_VACUUM, object_name="tea_box"))
+    assert not wrong.success and "only 'passata'" in wrong.message
+    dropped = probe.call(SetPump, "/pump/set", SetPump.Request(
+        command=SetPump.Request.COMMAND_DROP_OFF))
+    assert dropped.success and dropped.state.state == PumpState.STATE_OFF
+    probe.wait("/pump/state", lambda m: m.state == PumpState.STATE_OFF)
+
+
+def test_render_writes_a_png(hardware, tmp_path):
+    _, probe = hardware
+    path = tmp_path / "overhead.png"
+    response = probe.call(RenderImage, "/hardware/render",
+                          RenderImage.Request(path=str(path), width=320, height=240))
+    assert response.success, response.message
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    unknown = probe.call(RenderImage, "/hardware/render", RenderImage.Request(camera="nope"))
+    assert not unknown.success and "no camera named 'nope'" in unknown.message
+
+
+def test_lockstep_waits_for_commands(in_process_graph):
+    in_process_graph.add(HardwareNode(
+        context=in_process_graph.context,
+        parameter_overrides=[Parameter("mode", value="lockstep"),
+                             Parameter("lockstep_lead", value=0.05)]))
+    probe = Probe(in_process_graph)
+    probe.wait("/clock")
+    time.sleep(1.0)
+    assert probe.sim_time() == pytest.approx(0.05, abs=2e-3)  # no command: no progress
+    # A command stamped at the current time lets physics run lockstep_lead further.
+    msg = JointTrajectory(joint_names=NAMES)
+    msg.header.stamp = probe.wait("/clock").clock
+    msg.points.append(JointTrajectoryPoint(positions=list(panda.HOME_QPOS),
+                                           time_from_start=Duration(nanosec=100_000_000)))
+    probe.trajectory.publish(msg)
+    probe.wait("/clock", lambda m: m.clock.nanosec >= 99_000_000)
+    time.sleep(0.5)
+    assert probe.sim_time() == pytest.approx(0.1, abs=2e-3)

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +18,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+import ros_isolation
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, PumpState, RobotStatus, SceneDescription
 from packitin_msgs.srv import RenderImage, ResetScene, SetPump, SetSpeedFactor, StepSimulation
 from packitin_sim import panda
@@ -200,3 +204,24 @@ def test_lockstep_waits_for_commands(in_process_graph):
     probe.wait("/clock", lambda m: m.clock.nanosec >= 99_000_000)
     time.sleep(0.5)
     assert probe.sim_time() == pytest.approx(0.1, abs=2e-3)
+
+
+HARDWARE_EXE = str(Path(sys.executable).parent / "packitin_hardware")
+HARDWARE_YAML = str(Path(__file__).resolve().parent.parent / "packitin_sim/config/hardware.yaml")
+
+
+def test_the_console_script_runs_with_the_yaml_parameters(process_graph):
+    process_graph.start("hardware", [HARDWARE_EXE, "--ros-args", "--params-file", HARDWARE_YAML,
+                                     "-p", "scene_seed:=2"])
+    probe = Probe(process_graph.local)
+    scene = probe.wait("/scene", timeout=30.0)
+    assert scene.seed == 2 and scene.object_to_pack.name == "passata"
+    probe.wait("/joint_states")
+
+
+def test_a_bad_parameter_stops_the_node_with_one_readable_line():
+    result = subprocess.run([HARDWARE_EXE, "--ros-args", "-p", "held_mode:=glue"],
+                            capture_output=True, text=True, timeout=60,
+                            env=ros_isolation.isolated_ros_env())
+    assert result.returncode == 2
+    assert "held_mode='glue' must be one of ['suction', 'rigid']" in result.stdout

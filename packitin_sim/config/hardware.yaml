@@ -27,8 +27,8 @@ hardware:
     lockstep_lead: 0.04        # s physics may run past the latest command's stamp (lockstep)
     start_paused: false
     rates:                     # Hz of sim time
-      joint_states: 1000.0
-      clock: 1000.0
+      joint_states: 500.0      # the controller runs at 1 kHz; publishing costs the 1 kHz loop
+      clock: 500.0
       wrench: 250.0
       mocap: 120.0
       ground_truth: 120.0

@@ -119,8 +119,8 @@ class HardwareNode(Node):
             lockstep_lead=p("lockstep_lead", 0.04, "s of sim time physics may run past the "
                             "latest command's stamp in lockstep mode", low=0.001, high=10.0),
             start_paused=p("start_paused", False, "start with physics paused"),
-            joint_state_rate=p("rates.joint_states", 1000.0, "Hz (sim time)", low=0.0, high=1e4),
-            clock_rate=p("rates.clock", 1000.0, "Hz (sim time)", low=0.0, high=1e4),
+            joint_state_rate=p("rates.joint_states", 500.0, "Hz (sim time)", low=0.0, high=1e4),
+            clock_rate=p("rates.clock", 500.0, "Hz (sim time)", low=0.0, high=1e4),
             wrench_rate=p("rates.wrench", 250.0, "Hz (sim time)", low=0.0, high=1e4),
             mocap_rate=p("rates.mocap", 120.0, "Hz (sim time), the OptiTrack frame rate",
                          low=0.0, high=1e4),
@@ -520,7 +520,7 @@ def main(args=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as error:  # bad parameters or scene: one readable line
+    except (ValueError, OSError) as error:  # bad parameters or scene file: one readable line
         print(f"packitin hardware: {error}")
         raise SystemExit(2) from None
     finally:

@@ -217,7 +217,8 @@ def build_scene_spec(
             size=[0.0, 0.0, 0.05],
             rgba=[0.8, 0.8, 0.8, 1.0],
         )
-    spec.worldbody.add_light(name="top_light", pos=[0.5, 0.0, 2.0], dir=[0.0, 0.0, -1.0])
+    spec.worldbody.add_light(name="top_light", pos=[0.5, 0.0, 2.0], dir=[0.0, 0.0, -1.0],
+                             diffuse=[0.45, 0.45, 0.45])
     add_container(spec, scene.container)
     if include_objects:
         for placed in scene.placed_objects:

@@ -232,10 +232,13 @@ def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
 
 
 def _add_cameras(spec: mujoco.MjSpec, scene: Scene) -> None:
-    """An overhead camera above the container (for renders like the paper's scene figure)."""
+    """An overhead camera above the container (for renders like the paper's scene figure) and
+    a perspective view of the robot at work; a softer headlight so light surfaces keep detail."""
+    spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
+    spec.visual.headlight.ambient = [0.15, 0.15, 0.15]
     centre = np.asarray(scene.container.pos)
-    spec.worldbody.add_camera(name="overhead", pos=[centre[0], centre[1], centre[2] + 1.1],
-                              quat=[1.0, 0.0, 0.0, 0.0], fovy=35.0)  # looks down, +y up
+    spec.worldbody.add_camera(name="overhead", pos=[centre[0], centre[1], centre[2] + 1.0],
+                              quat=[1.0, 0.0, 0.0, 0.0], fovy=22.0)  # looks down, +y up
     spec.worldbody.add_camera(name="perspective", pos=[centre[0] + 0.9, centre[1] - 0.9,
                                                        centre[2] + 0.9],
                               xyaxes=[0.707, 0.707, 0.0, -0.4, 0.4, 0.82], fovy=45.0)

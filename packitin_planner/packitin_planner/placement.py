@@ -1,0 +1,455 @@
+"""The physics-informed placement planner (the paper's Algorithm 1, Eq. placement_cost). ROS-free.
+
+Given the container, the current poses of the objects in it and the object to pack:
+sample S upright poses of the object on the container floor, teleport it to each, integrate the
+physics M steps (one batched, multi-threaded `mujoco.rollout` call for all samples), and score
+each with
+
+    J = sum_j || W * (t(T_j settled) - t(T_j)) ||_2  +  beta * K(settled)
+
+(j over the objects already in the container; W * d is the elementwise weighted displacement;
+K = lasting penetrations, see below). The best sample's settled pose is the answer, with G, the
+objects the object to pack collides with at the sampled pose.
+
+Choices the paper leaves open, made here:
+- Samples: the object upright (its z along the container's z), yaw uniform, x and y uniform over
+  the positions where its footprint (yaw-aware bounding box) stays within the inner walls,
+  centre at floor + height / 2. All other objects start where the state says, at rest.
+- K counts pairs of bodies (object-object, object-container) whose deepest contact still
+  penetrates more than `penetration_threshold` after the M steps. It is measured by contact
+  sensors in the planner's model (reduce="mindist"), so it comes out of the same threaded rollout;
+  the rollout runs M + 1 steps because a sensor row is computed at the state before its step, and
+  row M is the configuration after M steps. Pairs, not contact points: a box resting on a box
+  makes up to 8 contact points, and one bad pair must not count as eight.
+- The pose returned is the best sample's settled x, y and yaw, upright, at floor + height / 2
+  (the sampled height): the MPC is asked for an upright object on the floor, and G was found at
+  that height. The raw settled pose is in the result too.
+- No warm-start leaks between samples: every rollout starts from an explicit zero
+  qacc_warmstart, so a sample's cost does not depend on which samples ran before it on the same
+  thread (pitfall 2 of the feasibility notes). Thread count is fixed per planner (pitfall 4).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from packitin_sim.catalogue import ObjectSpec, add_object
+from packitin_sim.scene import PlacedObject, Scene, build_scene_spec
+
+STRATEGY_PHYSICS_INFORMED = "physics_informed"
+STRATEGY_RANDOM = "random"  # the paper's Uninformed Pose baseline
+STRATEGIES = (STRATEGY_PHYSICS_INFORMED, STRATEGY_RANDOM)
+
+# Where the object to pack waits in the model's qpos0 (every rollout teleports it anyway).
+_PARKING_HEIGHT = 1.0  # m above the container floor
+
+Pose = tuple[Sequence[float], Sequence[float]]  # (pos xyz, quat wxyz), world frame
+
+
+class PlanningInputError(ValueError):
+    """The request or the state cannot be planned from; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Parameters of Algorithm 1 and Eq. placement_cost (defaults: the paper's)."""
+
+    num_samples: int = 300  # S
+    settle_steps: int = 30  # M
+    weights: tuple[float, float, float] = (1.0, 1.0, 10.0)  # W = (w_x, w_y, w_z)
+    beta: float = 1000.0  # weight of K, the count of lasting penetrations
+    penetration_threshold: float = 0.002  # m; shallower contacts are resting contacts
+    timestep: float = 0.006  # s, the MPC's model step
+    threads: int = 2  # rollout threads; pinned so results do not depend on the machine
+    # Requests above these are capped (and the result says so): a planner that is asked for a
+    # billion samples should answer in seconds, not allocate gigabytes.
+    max_samples: int = 5000
+    max_settle_steps: int = 500
+
+    def __post_init__(self) -> None:
+        problems = []
+        for name in ("num_samples", "settle_steps", "max_samples", "max_settle_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                problems.append(f"{name} must be an integer >= 1, got {value!r}")
+        if len(self.weights) != 3 or not all(
+            math.isfinite(w) and w >= 0.0 for w in self.weights
+        ):
+            problems.append(f"weights must be 3 finite numbers >= 0, got {self.weights!r}")
+        for name in ("beta", "penetration_threshold"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                problems.append(f"{name} must be finite and >= 0, got {value!r}")
+        if not (math.isfinite(self.timestep) and 0.0 < self.timestep <= 0.05):
+            problems.append(f"timestep must be in (0, 0.05] s, got {self.timestep!r}")
+        if isinstance(self.threads, bool) or not 0 <= int(self.threads) <= 256:
+            problems.append(f"threads must be in 0..256, got {self.threads!r}")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+
+@dataclass
+class Evaluation:
+    """Costs of a batch of sampled poses, and where everything ended up."""
+
+    costs: np.ndarray  # (S,) J
+    displacement_costs: np.ndarray  # (S,) the sum of weighted displacement norms
+    lasting_penetrations: np.ndarray  # (S,) K, pairs of bodies
+    settled_positions: np.ndarray  # (S, n_bodies, 3): placed objects in order, then the new one
+    settled_quats: np.ndarray  # (S, n_bodies, 4)
+
+
+@dataclass
+class PlacementResult:
+    """The planner's answer. Poses are in the world frame, quat (w, x, y, z)."""
+
+    strategy: str
+    object_name: str
+    pack_pos: np.ndarray  # the pose to pack at: settled x, y, yaw, upright at the sampled height
+    pack_quat: np.ndarray
+    collision_objects: list[str]  # G: objects in collision at the sampled pose
+    cost: float  # J of the chosen sample
+    costs: np.ndarray  # J of every sample, in sampling order
+    candidate_positions: np.ndarray  # (S, 3) sampled positions
+    candidate_yaws: np.ndarray  # (S,) sampled yaws in the container frame, rad
+    best_index: int
+    sampled_pos: np.ndarray  # the chosen sample as teleported
+    sampled_quat: np.ndarray
+    settled_pos: np.ndarray  # the chosen sample after M steps, as physics left it
+    settled_quat: np.ndarray
+    displacement_cost: float
+    lasting_penetrations: int
+    settled_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # every object, after M steps
+    num_samples: int
+    settle_steps: int
+    seed: int
+    planning_time: float  # s, wall clock
+    notes: list[str] = field(default_factory=list)  # e.g. capped requests
+
+    @property
+    def samples_evaluated(self) -> int:
+        return len(self.costs)
+
+
+class PlacementPlanner:
+    """Algorithm 1 over one scene's geometry and one object to pack.
+
+    The MuJoCo model (container, the scene's objects as free bodies, the object to pack as a free
+    body, no robot) is built once; the poses of the objects come with every plan() call. Not
+    thread-safe: one call at a time. Close it (or use it as a context manager) to stop the
+    rollout threads, unless the rollout object was passed in.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        settings: PlannerSettings | None = None,
+        object_to_pack: ObjectSpec | None = None,
+        rollout: mujoco.rollout.Rollout | None = None,
+    ):
+        self.settings = settings or PlannerSettings()
+        if object_to_pack is not None and object_to_pack.name != scene.object_to_pack:
+            if object_to_pack.name in scene.object_names:
+                raise PlanningInputError(
+                    f"{object_to_pack.name!r} is already in the container; it cannot be packed")
+            scene = dataclasses.replace(
+                scene, object_specs={**scene.object_specs, object_to_pack.name: object_to_pack},
+                object_to_pack=object_to_pack.name)
+        self.scene = scene
+        self.container = scene.container
+        self.object_spec = scene.object_to_pack_spec
+        self.object_name = self.object_spec.name
+        self.placed_names = list(scene.object_names)
+        self._body_names = [*self.placed_names, self.object_name]
+        self._check_fits()
+
+        self.model = self._build_model()
+        m = self.model
+        self._nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        qpos_offset = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_TIME)  # time comes first
+        self._body_ids = np.array([m.body(n).id for n in self._body_names])
+        self._qpos_adr = np.array([m.joint(f"{n}_joint").qposadr[0] for n in self._body_names])
+        self._state_pos = qpos_offset + self._qpos_adr[:, None] + np.arange(3)  # (n_bodies, 3)
+        self._state_quat = qpos_offset + self._qpos_adr[:, None] + 3 + np.arange(4)
+        self._object_geom = m.body(self.object_name).geomadr[0]
+
+        self._threads = int(self.settings.threads)
+        self._owns_rollout = rollout is None
+        self._rollout = rollout or mujoco.rollout.Rollout(nthread=self._threads)
+        # One MjData per rollout thread (the calling thread when threads is 0).
+        self._thread_data = [mujoco.MjData(m) for _ in range(max(1, self._threads))]
+        self._data = mujoco.MjData(m)  # for initial states and collision checks
+        self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
+
+    # ---- model ---------------------------------------------------------------------------------
+    def _build_model(self) -> mujoco.MjModel:
+        # No ground plane: the container floor carries everything, and an object pushed out of
+        # the container should fall (and cost) rather than rest beside it.
+        spec = build_scene_spec(self.scene, timestep=self.settings.timestep,
+                                include_ground=False)
+        parking = self.container.container_to_world(np.array([0.0, 0.0, _PARKING_HEIGHT]))
+        add_object(spec, self.object_spec, self.object_name, parking, self.container.quat)
+        # Contact sensors for K: one per pair of bodies that can penetrate each other, each
+        # reporting (number of contacts, deepest distance) of that pair.
+        self._sensor_pairs = [
+            (a, b) for i, a in enumerate(self._body_names) for b in self._body_names[i + 1:]
+        ] + [(a, "container") for a in self._body_names]
+        data_found_dist = (1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)) | (
+            1 << int(mujoco.mjtConDataField.mjCONDATA_DIST))
+        reduce_mindist = 1
+        for a, b in self._sensor_pairs:
+            spec.add_sensor(
+                name=f"contact_{a}__{b}", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
+                reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b,
+                intprm=[data_found_dist, reduce_mindist, 1])
+        return spec.compile()
+
+    def _check_fits(self) -> None:
+        reach_x, reach_y = self._reach(np.array([0.0, 0.5 * np.pi]))
+        half_width, half_length = 0.5 * self.container.width, 0.5 * self.container.length
+        if np.all((reach_x > half_width) | (reach_y > half_length)):
+            raise PlanningInputError(
+                f"{self.object_name} ({self.object_spec.shape} {self.object_spec.size}) does not "
+                f"fit upright on the {self.container.width} x {self.container.length} m floor")
+
+    def _reach(self, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Half extents, along the container's x and y, of the footprint at each yaw."""
+        obj = self.object_spec
+        if obj.shape == "cylinder":
+            return np.full(len(yaws), obj.radius), np.full(len(yaws), obj.radius)
+        half_x, half_y = obj.half_extents[:2]
+        cos, sin = np.abs(np.cos(yaws)), np.abs(np.sin(yaws))
+        return half_x * cos + half_y * sin, half_x * sin + half_y * cos
+
+    # ---- sampling ------------------------------------------------------------------------------
+    def sample_poses(self, count: int, rng: np.random.Generator):
+        """`count` upright poses on the floor: (positions (n, 3), quats (n, 4), yaws (n,))."""
+        yaws = rng.uniform(-np.pi, np.pi, count)
+        unit = rng.uniform(-1.0, 1.0, (count, 2))
+        reach_x, reach_y = self._reach(yaws)
+        # A yaw at which the footprint is wider than the floor is kept at the centre line: it
+        # collides with the walls and its cost says so.
+        room_x = np.maximum(0.0, 0.5 * self.container.width - reach_x)
+        room_y = np.maximum(0.0, 0.5 * self.container.length - reach_y)
+        local = np.column_stack([unit[:, 0] * room_x, unit[:, 1] * room_y,
+                                 np.full(count, 0.5 * self.object_spec.height)])
+        positions = self.container.container_to_world(local)
+        quats = _compose_yaw(np.asarray(self.container.quat, dtype=float), yaws)
+        return positions, quats, yaws
+
+    # ---- evaluation ----------------------------------------------------------------------------
+    def initial_state(self, object_poses: Mapping[str, Pose] | None) -> np.ndarray:
+        """The FULLPHYSICS state of the placed objects at the given poses, at rest; the object to
+        pack parked. Raises PlanningInputError on missing or non-finite poses."""
+        poses = self._checked_poses(object_poses)
+        d = self._data
+        mujoco.mj_resetData(self.model, d)
+        for name, adr in zip(self.placed_names, self._qpos_adr[:-1], strict=True):
+            pos, quat = poses[name]
+            d.qpos[adr:adr + 3] = pos
+            d.qpos[adr + 3:adr + 7] = quat
+        state = np.empty(self._nstate)
+        mujoco.mj_getState(self.model, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        return state
+
+    def evaluate(self, object_poses: Mapping[str, Pose] | None, positions: np.ndarray,
+                 quats: np.ndarray, settle_steps: int | None = None) -> Evaluation:
+        """J of each teleported pose (positions (S, 3), quats (S, 4)) after settle_steps steps."""
+        steps = int(settle_steps or self.settings.settle_steps)
+        positions, quats = np.atleast_2d(positions), np.atleast_2d(quats)
+        count = len(positions)
+        initial, warmstart, states, sensors = self._batch_buffers(count, steps)
+        initial[:] = self.initial_state(object_poses)
+        initial[:, self._state_pos[-1]] = positions
+        initial[:, self._state_quat[-1]] = quats
+        # M + 1 steps: sensor row M is computed at the configuration after M steps (see module).
+        self._rollout.rollout(self.model, self._thread_data, initial, nstep=steps + 1,
+                              initial_warmstart=warmstart, state=states, sensordata=sensors)
+        settled = states[:, steps - 1]
+        settled_positions = settled[:, self._state_pos]  # (S, n_bodies, 3)
+        settled_quats = settled[:, self._state_quat]
+        moved = settled_positions[:, :-1] - initial[:, self._state_pos[:-1]]
+        weighted = moved * np.asarray(self.settings.weights)
+        displacement = np.linalg.norm(weighted, axis=2).sum(axis=1)
+        pairs = sensors[:, steps].reshape(count, -1, 2)  # (found, deepest distance) per pair
+        penetrating = (pairs[:, :, 0] > 0) & (
+            pairs[:, :, 1] < -self.settings.penetration_threshold)
+        lasting = penetrating.sum(axis=1)
+        return Evaluation(costs=displacement + self.settings.beta * lasting,
+                          displacement_costs=displacement, lasting_penetrations=lasting,
+                          settled_positions=settled_positions.copy(),
+                          settled_quats=settled_quats.copy())
+
+    def collisions_at(self, object_poses: Mapping[str, Pose] | None, pos: Sequence[float],
+                      quat: Sequence[float]) -> list[str]:
+        """G: the placed objects in contact (penetrating) with the object to pack at a pose."""
+        state = self.initial_state(object_poses)
+        state[self._state_pos[-1]] = pos
+        state[self._state_quat[-1]] = quat
+        m, d = self.model, self._data
+        mujoco.mj_setState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_fwdPosition(m, d)  # kinematics and collision detection
+        ncon = d.ncon
+        penetrating = d.contact.dist[:ncon] < 0.0
+        bodies = m.geom_bodyid[d.contact.geom[:ncon]][penetrating]  # (n, 2)
+        object_body = self._body_ids[-1]
+        touching = set(bodies[bodies[:, 0] == object_body, 1]) | set(
+            bodies[bodies[:, 1] == object_body, 0])
+        return [name for name, body in zip(self.placed_names, self._body_ids[:-1], strict=True)
+                if body in touching]
+
+    def _batch_buffers(self, count: int, steps: int) -> tuple[np.ndarray, ...]:
+        """Rollout arrays, reused while the batch shape repeats (the usual case)."""
+        key = (count, steps)
+        if key not in self._buffers:
+            self._buffers.clear()
+            self._buffers[key] = (
+                np.empty((count, self._nstate)),
+                np.zeros((count, self.model.nv)),  # qacc warm-start: zero for every sample
+                np.empty((count, steps + 1, self._nstate)),
+                np.empty((count, steps + 1, self.model.nsensordata)),
+            )
+        return self._buffers[key]
+
+    # ---- planning ------------------------------------------------------------------------------
+    def plan(self, object_poses: Mapping[str, Pose] | None = None, *,
+             num_samples: int | None = None, settle_steps: int | None = None, seed: int = 0,
+             strategy: str = STRATEGY_PHYSICS_INFORMED) -> PlacementResult:
+        """Algorithm 1 (or the random baseline) from the given poses (default: the scene's).
+
+        object_poses: name -> (pos, quat wxyz) for every placed object of the scene; other names
+        (e.g. the object to pack, held by the robot) are ignored. Deterministic in seed.
+        """
+        start = time.perf_counter()
+        if strategy not in STRATEGIES:
+            raise PlanningInputError(f"unknown strategy {strategy!r}; expected one of "
+                                     f"{list(STRATEGIES)}")
+        notes: list[str] = []
+        samples = self._count("num_samples", num_samples, self.settings.num_samples,
+                              self.settings.max_samples, notes)
+        steps = self._count("settle_steps", settle_steps, self.settings.settle_steps,
+                            self.settings.max_settle_steps, notes)
+        if strategy == STRATEGY_RANDOM:
+            samples = 1  # one uninformed pose; it is still simulated so that its cost is known
+        poses = self._checked_poses(object_poses)
+        rng = np.random.default_rng(int(seed) & 0xFFFF_FFFF_FFFF_FFFF)  # any int64 seed
+        positions, quats, yaws = self.sample_poses(samples, rng)
+        evaluation = self.evaluate(poses, positions, quats, steps)
+        best = int(np.argmin(evaluation.costs))  # first of equal costs: deterministic
+        sampled_pos, sampled_quat = positions[best].copy(), quats[best].copy()
+        settled_pos = evaluation.settled_positions[best, -1].copy()
+        settled_quat = evaluation.settled_quats[best, -1].copy()
+        if strategy == STRATEGY_RANDOM:
+            pack_pos, pack_quat = sampled_pos, sampled_quat
+        else:
+            pack_pos, pack_quat = self._upright_on_floor(settled_pos, settled_quat)
+        settled_poses = {
+            name: (evaluation.settled_positions[best, i].copy(),
+                   evaluation.settled_quats[best, i].copy())
+            for i, name in enumerate(self._body_names)}
+        return PlacementResult(
+            strategy=strategy, object_name=self.object_name,
+            pack_pos=pack_pos, pack_quat=pack_quat,
+            collision_objects=self.collisions_at(poses, sampled_pos, sampled_quat),
+            cost=float(evaluation.costs[best]), costs=evaluation.costs.copy(),
+            candidate_positions=positions, candidate_yaws=yaws, best_index=best,
+            sampled_pos=sampled_pos, sampled_quat=sampled_quat,
+            settled_pos=settled_pos, settled_quat=settled_quat,
+            displacement_cost=float(evaluation.displacement_costs[best]),
+            lasting_penetrations=int(evaluation.lasting_penetrations[best]),
+            settled_poses=settled_poses, num_samples=samples, settle_steps=steps,
+            seed=int(seed), planning_time=time.perf_counter() - start, notes=notes)
+
+    def settled_scene(self, result: PlacementResult) -> Scene:
+        """The scene after the chosen sample settled, the packed object included as placed."""
+        placed = [PlacedObject(name, tuple(map(float, pos)), tuple(map(float, quat)))
+                  for name, (pos, quat) in result.settled_poses.items()]
+        return dataclasses.replace(self.scene, scene_id=f"{self.scene.scene_id}_settled",
+                                   placed_objects=placed)
+
+    def _upright_on_floor(self, pos: np.ndarray, quat: np.ndarray):
+        """The pose at (x, y) of pos, upright with the yaw of quat, centre at the sampled height."""
+        container = self.container
+        local = container.world_to_container(pos)
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, quat)
+        x_axis = container.rotation.T @ rotation.reshape(3, 3)[:, 0]  # in the container frame
+        if math.hypot(x_axis[0], x_axis[1]) > 1e-6:
+            yaw = math.atan2(x_axis[1], x_axis[0])
+        else:  # object x axis vertical (it fell on its side): use its y axis for the heading
+            y_axis = container.rotation.T @ rotation.reshape(3, 3)[:, 1]
+            yaw = math.atan2(y_axis[1], y_axis[0]) - 0.5 * math.pi
+        local[2] = 0.5 * self.object_spec.height
+        return (container.container_to_world(local),
+                _compose_yaw(np.asarray(container.quat, dtype=float), np.array([yaw]))[0])
+
+    @staticmethod
+    def _count(name: str, requested, default: int, cap: int, notes: list[str]) -> int:
+        if requested is None:
+            return default
+        if isinstance(requested, bool) or not isinstance(requested, (int, np.integer)):
+            raise PlanningInputError(f"{name} must be an integer, got {requested!r}")
+        if requested < 1:
+            raise PlanningInputError(f"{name} must be at least 1, got {requested} (0 in a "
+                                     f"request means the default, {default})")
+        if requested > cap:
+            notes.append(f"{name} {requested} capped to {cap}")
+            return cap
+        return int(requested)
+
+    def _checked_poses(self, object_poses: Mapping[str, Pose] | None) -> dict[str, Pose]:
+        if object_poses is None:
+            return {p.name: (np.asarray(p.pos, float), np.asarray(p.quat, float))
+                    for p in self.scene.placed_objects}
+        missing = [name for name in self.placed_names if name not in object_poses]
+        if missing:
+            raise PlanningInputError(
+                f"the state has no pose for {missing} (the scene's objects are "
+                f"{self.placed_names}; state has {sorted(object_poses)})")
+        checked = {}
+        for name in self.placed_names:
+            pos, quat = (np.asarray(v, dtype=float) for v in object_poses[name])
+            if pos.shape != (3,) or quat.shape != (4,):
+                raise PlanningInputError(f"pose of {name}: expected 3 + 4 numbers, got "
+                                         f"{pos.shape} + {quat.shape}")
+            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
+                raise PlanningInputError(f"pose of {name} is not finite (pos {pos.tolist()}, "
+                                         f"quat {quat.tolist()}): fix the state source")
+            norm = float(np.linalg.norm(quat))
+            if norm < 1e-6:
+                raise PlanningInputError(f"pose of {name}: zero quaternion {quat.tolist()}")
+            checked[name] = (pos, quat / norm)
+        return checked
+
+    # ---- life cycle ----------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._owns_rollout and self._rollout is not None:
+            self._rollout.close()
+        self._rollout = None
+
+    def __enter__(self) -> PlacementPlanner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _compose_yaw(base_quat: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+    """base_quat * (rotation by each yaw about z), as (n, 4) quaternions (w, x, y, z)."""
+    half = 0.5 * np.asarray(yaws, dtype=float)
+    yaw_quats = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half),
+                                 np.sin(half)])
+    w0, v0 = base_quat[0], base_quat[1:]
+    w1, v1 = yaw_quats[:, 0], yaw_quats[:, 1:]
+    w = w0 * w1 - v1 @ v0
+    v = w0 * v1 + w1[:, None] * v0 + np.cross(v0, v1)
+    return np.column_stack([w, v])

@@ -791,3 +791,19 @@ def _fill_container(
     if data.ncon and data.contact.dist[: data.ncon].min() < -settings.max_penetration:
         return "deep penetration"
     return None
+
+
+def upright_scene(objects: Sequence[tuple[ObjectSpec, tuple[float, float]]],
+                  catalogue: Catalogue | None = None, scene_id: str = "hand_built") -> Scene:
+    """A hand-built scene: the catalogue's container and object to pack, with each object
+    standing upright (z up) on the floor at world (x, y). For tests and examples."""
+    catalogue = catalogue or load_catalogue()
+    floor = catalogue.container.pos[2]
+    specs = {catalogue.object_to_pack.name: catalogue.object_to_pack}
+    placed = []
+    for spec, (x, y) in objects:
+        specs[spec.name] = spec
+        placed.append(PlacedObject(spec.name, (float(x), float(y), floor + 0.5 * spec.height),
+                                   (1.0, 0.0, 0.0, 0.0)))
+    return Scene(scene_id=scene_id, seed=None, container=catalogue.container, object_specs=specs,
+                 object_to_pack=catalogue.object_to_pack.name, placed_objects=placed)

@@ -1,0 +1,55 @@
+# Residual weights per task stage: the paper's Table of weight modifiers (w running, w_f
+# terminal), read by packitin_mpc.costs.load_weights. Each residual r enters the cost as
+# w * 0.5 * (r / scale)^2 summed over its components; `scale` gives residuals of different
+# units comparable magnitudes (scale 1 = the paper's raw units).
+#
+# Residuals (see the paper's "Residuals"):
+#   pos_x, pos_y, pos_z  held object position minus the stage's target (m)
+#   upright              x and y of the held object's z axis (sin of its tilt; 0 when upright)
+#   ee_force             force on the tool tip, held object's weight removed (N), 3 components
+#   rjl                  cosh(q - joint midpoint) - 1 per joint
+#   rjv                  joint velocity per joint (rad/s); a list gives per-joint weights
+#   obstacle_repulsion   exp(-xy distance of each object in G to the target), weight decaying
+#                        linearly to 0 over or_decay_steps MPC steps from the start of INSERT
+#   control              joint torque (Nm): not in the paper; a small weight keeps the
+#                        iLQR's control Hessian well conditioned
+scales:
+  pos: 1.0
+  upright: 1.0
+  ee_force: 10.0
+  rjl: 1.0
+  rjv: 1.0
+  obstacle_repulsion: 1.0
+  control: 10.0
+or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
+stages:
+  PRE_PACK:
+    pos_x: {w: 2.0, w_f: 100.0}
+    pos_y: {w: 2.0, w_f: 100.0}
+    pos_z: {w: 0.1, w_f: 50.0}
+    upright: {w: 0.1, w_f: 20.0}
+    ee_force: {w: 0.0, w_f: 0.0}
+    rjl: {w: 0.01, w_f: 0.1}
+    rjv: {w: 0.02, w_f: 1.0}
+    obstacle_repulsion: {w: 0.0, w_f: 0.0}
+    control: {w: 0.001, w_f: 0.0}
+  INSERT:
+    pos_x: {w: 1.0, w_f: 100.0}
+    pos_y: {w: 1.0, w_f: 100.0}
+    pos_z: {w: 1.0, w_f: 200.0}
+    upright: {w: 0.0, w_f: 0.0}
+    ee_force: {w: 1.0, w_f: 1.0}
+    rjl: {w: 0.01, w_f: 0.1}
+    rjv: {w: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02], w_f: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02]}
+    obstacle_repulsion: {w: 1.0, w_f: 1.0}
+    control: {w: 0.001, w_f: 0.0}
+  FINE_TUNE:
+    pos_x: {w: 1.0, w_f: 200.0}
+    pos_y: {w: 1.0, w_f: 200.0}
+    pos_z: {w: 0.01, w_f: 20.0}
+    upright: {w: 0.1, w_f: 20.0}
+    ee_force: {w: 0.0, w_f: 0.0}
+    rjl: {w: 0.01, w_f: 0.1}
+    rjv: {w: 0.02, w_f: 1.0}
+    obstacle_repulsion: {w: 0.0, w_f: 0.0}
+    control: {w: 0.001, w_f: 0.0}

@@ -1,0 +1,216 @@
+"""The MPC controller without ROS: state in, one optimiser iteration, a joint trajectory out.
+
+`PackingMPC` owns the nominal model (rigid pump, the container's objects unless configured as
+the Uninformed Physics baseline), the optimiser and the task stages. `plan(state)` takes the
+measured arm state and object states, advances the stage, warm-starts from the shifted previous
+solution, runs one iLQR iteration and returns the trajectory for the hardware's PD + FF loop.
+`ClosedLoop` runs it against the ROS-free emulator in lockstep, for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from packitin_mpc.costs import Weights, load_weights
+from packitin_mpc.ilqr import ILQR, IterationStats
+from packitin_mpc.task import DONE, FINE_TUNE, PackingTask, StageThresholds
+from packitin_sim import panda
+from packitin_sim.scene import Scene
+from packitin_sim.world import World, nominal_options
+
+
+@dataclass
+class MPCOptions:
+    horizon: int = 100                 # T
+    timestep: float = 0.006            # dt of the model
+    derivative_interval: int = 10      # derivatives every k-th step
+    threads: int = 2
+    uninformed_physics: bool = False   # baseline: the container's objects removed from the model
+    iterations_per_cycle: int = 1
+    thresholds: StageThresholds = field(default_factory=StageThresholds)
+
+
+@dataclass
+class MeasuredState:
+    time: float                        # s
+    q: np.ndarray                      # (7,)
+    qd: np.ndarray                     # (7,)
+    objects: dict[str, tuple[np.ndarray, np.ndarray]]  # name -> (pos, quat wxyz)
+    object_velocities: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (6,)
+
+
+@dataclass
+class Plan:
+    start_time: float                  # s: the time of the state the plan starts from
+    times: np.ndarray                  # (T+1,) s from start_time
+    positions: np.ndarray              # (T+1, 7)
+    velocities: np.ndarray             # (T+1, 7)
+    efforts: np.ndarray                # (T+1, 7) feed-forward, excluding gravity
+    stage: str
+    stats: IterationStats
+    held_position: np.ndarray          # (3,) at the plan's start
+
+
+class PackingMPC:
+    def __init__(self, scene: Scene, options: MPCOptions | None = None,
+                 weights: Weights | None = None):
+        options = options or MPCOptions()
+        self.options = options
+        self.world = World(scene, nominal_options(options.timestep,
+                                                  not options.uninformed_physics,
+                                                  task_sensors=True))
+        self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
+                              options.derivative_interval, options.threads)
+        self.task: PackingTask | None = None
+        self._last_time: float | None = None
+        self._data = mujoco.MjData(self.world.model)
+
+    def set_goal(self, pack_position: np.ndarray, collision_objects: list[str]) -> None:
+        """A new packing goal: G by name; objects not in the model (Uninformed Physics) are
+        ignored. Raises ValueError for a goal outside the container."""
+        pack_position = np.asarray(pack_position, float)
+        if pack_position.shape != (3,) or not np.all(np.isfinite(pack_position)):
+            raise ValueError("the pack position must be 3 finite numbers")
+        container = self.world.scene.container
+        local = container.world_to_container(pack_position)
+        half = 0.5 * np.array(container.size[:2])
+        if np.any(np.abs(local[:2]) > half) or not (0.0 <= local[2] <= container.h_max):
+            raise ValueError(f"pack position {np.round(pack_position, 3).tolist()} is outside "
+                             f"the container (inner {container.size[0]:.2f} x "
+                             f"{container.size[1]:.2f} m, h_max {container.h_max:.2f} m)")
+        names = self.world.object_names
+        repulsed = tuple(names.index(n) for n in collision_objects if n in names)
+        inside = lambda p: bool(np.all(np.abs(container.world_to_container(p)[:2]) <= half))
+        self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside)
+        self.optimizer.reset_controls()
+        self._last_time = None
+
+    def full_state(self, measured: MeasuredState) -> np.ndarray:
+        """The nominal model's state from measurements (objects missing from them keep the
+        scene's poses; the model has no objects in the Uninformed Physics baseline)."""
+        w, d = self.world, self._data
+        d.time = measured.time
+        d.qpos[:] = w.home_qpos
+        d.qvel[:] = 0.0
+        d.qpos[w.arm_qpos] = measured.q
+        d.qvel[w.arm_dof] = measured.qd
+        for name, qadr, dadr in zip(w.object_names, w.object_qpos, w.object_dof, strict=True):
+            if name in measured.objects:
+                pos, quat = measured.objects[name]
+                d.qpos[qadr:qadr + 3], d.qpos[qadr + 3:qadr + 7] = pos, quat
+            if name in measured.object_velocities:
+                velocity = measured.object_velocities[name]  # world (angular, linear)
+                d.qvel[dadr:dadr + 3] = velocity[3:]
+                # free joints take angular velocity in the body frame
+                rot = np.zeros(9)
+                mujoco.mju_quat2Mat(rot, d.qpos[qadr + 3:qadr + 7])
+                d.qvel[dadr + 3:dadr + 6] = rot.reshape(3, 3).T @ velocity[:3]
+        return self.optimizer.full_state(d)
+
+    def held_position(self, x: np.ndarray) -> np.ndarray:
+        d = self._data
+        mujoco.mj_setState(self.world.model, d, x, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_kinematics(self.world.model, d)
+        return d.xpos[self.world.held_body].copy()
+
+    def plan(self, measured: MeasuredState) -> Plan:
+        if self.task is None:
+            raise RuntimeError("no goal: call set_goal first")
+        x0 = self.full_state(measured)
+        dt = self.options.timestep
+        elapsed = 0 if self._last_time is None else int(round((measured.time - self._last_time)
+                                                              / dt))
+        self._last_time = measured.time
+        held = self.held_position(x0)
+        stage = self.task.update(held, elapsed)
+        self.optimizer.shift(elapsed)
+        stats = None
+        for _ in range(max(1, self.options.iterations_per_cycle)):
+            stats = self.optimizer.iterate(x0, self.task.target())
+        q, qd = self.optimizer.planned_arm()
+        efforts = np.vstack([self.optimizer.U, np.zeros((1, 7))])
+        times = np.arange(self.options.horizon + 1) * dt
+        return Plan(measured.time, times, q, qd, efforts, stage, stats, held)
+
+
+@dataclass
+class EpisodeResult:
+    outcome: str               # "success" (reached FINE_TUNE), "timeout", "force", "detached"
+    stage: str
+    execution_time: float      # s of sim time
+    final_distance: float      # m, held object to the pack pose
+    reached_fine_tune_at: float | None
+    mean_ee_force: float
+    cycles: int
+    mean_iteration_time: float
+
+
+class ClosedLoop:
+    """PackingMPC driving the ROS-free emulator in lockstep: each cycle the emulator runs
+    `cycle` seconds with the previous plan while the next one is 'computed' from the state at
+    the cycle's start, as the asynchronous MPC does on the real system."""
+
+    def __init__(self, emulator, mpc: PackingMPC, cycle: float = 0.04):
+        self.emulator, self.mpc, self.cycle = emulator, mpc, cycle
+
+    def measure(self) -> MeasuredState:
+        e, w = self.emulator, self.emulator.world
+        q, qd = w.arm_state()
+        objects, velocities = {}, {}
+        for name, body in zip(w.object_names, w.object_bodies, strict=True):
+            objects[name] = w.object_pose(name)
+            v = np.zeros(6)
+            mujoco.mj_objectVelocity(w.model, w.data, mujoco.mjtObj.mjOBJ_BODY, int(body), v, 0)
+            velocities[name] = v
+        return MeasuredState(e.time, q, qd, objects, velocities)
+
+    def run(self, time_limit: float = 20.0, stop_at_fine_tune: bool = False,
+            on_cycle=None) -> EpisodeResult:
+        e = self.emulator
+        start = e.time
+        forces, iteration_times, cycles = [], [], 0
+        reached = None
+        plan = None
+        while e.time - start < time_limit:
+            measured = self.measure()
+            new_plan = self.mpc.plan(measured)
+            iteration_times.append(new_plan.stats.total_time)
+            # The new plan reaches the robot one cycle after the state it was made from.
+            steps = int(round(self.cycle / e.model.opt.timestep))
+            for _ in range(steps):
+                e.step()
+                forces.append(float(np.linalg.norm(e.external_force)))
+                if e.force_stopped or e.pump.state == 3:
+                    break
+            plan = new_plan
+            e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))
+            cycles += 1
+            if on_cycle is not None:
+                on_cycle(plan, e)
+            if plan.stage in (FINE_TUNE, DONE) and reached is None:
+                reached = e.time - start
+                if stop_at_fine_tune:
+                    break
+            if plan.stage == DONE or e.force_stopped or e.pump.state == 3:
+                break
+        held = self.mpc.held_position(self.mpc.full_state(self.measure()))
+        outcome = ("force" if e.force_stopped else "detached" if e.pump.state == 3
+                   else "success" if reached is not None else "timeout")
+        return EpisodeResult(outcome, self.mpc.task.stage, e.time - start,
+                             self.mpc.task.distance(held), reached,
+                             float(np.mean(forces)) if forces else 0.0, cycles,
+                             float(np.mean(iteration_times)) if iteration_times else math.nan)
+
+
+def plan_points(plan: Plan) -> list[dict]:
+    """The plan as trajectory points, inside the joint and velocity limits."""
+    positions = np.clip(plan.positions, panda.JOINT_LOWER, panda.JOINT_UPPER)
+    velocities = np.clip(plan.velocities, -panda.VELOCITY_LIMITS, panda.VELOCITY_LIMITS)
+    efforts = np.clip(plan.efforts, -panda.TORQUE_LIMITS, panda.TORQUE_LIMITS)
+    return [dict(time=float(t), positions=positions[i].tolist(),
+                 velocities=velocities[i].tolist(), efforts=efforts[i].tolist())
+            for i, t in enumerate(plan.times)]

@@ -1,0 +1,220 @@
+"""The packing task's residuals and their per-stage weights (the paper's Table, from YAML).
+
+Each residual r enters the running cost as w * 0.5 * (r / scale)^2, and the terminal cost with
+w_f. Residuals are evaluated for a whole trajectory at once (arrays over time), together with
+their Jacobians with respect to the optimiser's reduced state and the controls: the parts that
+come from sensors (held object position and z axis, tip force) use the finite-difference sensor
+Jacobians of the dynamics derivatives; the others are analytic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from packitin_sim import panda
+
+STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
+RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "ee_force", "rjl", "rjv",
+             "obstacle_repulsion", "control")
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "config" / "weights.yaml"
+JOINT_MID = 0.5 * (panda.JOINT_LOWER + panda.JOINT_UPPER)
+
+
+@dataclass(frozen=True)
+class StageWeights:
+    """Running (w) and terminal (w_f) weights of one stage, per residual component."""
+
+    running: dict[str, np.ndarray]
+    terminal: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Weights:
+    stages: dict[str, StageWeights]
+    scales: dict[str, float]
+    or_decay_steps: int
+
+
+def _components(name: str) -> int:
+    return {"ee_force": 3, "rjl": 7, "rjv": 7, "control": 7, "upright": 2}.get(name, 1)
+
+
+def load_weights(path: str | Path | None = None) -> Weights:
+    """Read and check a weights file (default: the packaged config/weights.yaml)."""
+    path = Path(path) if path else DEFAULT_WEIGHTS
+    data = yaml.safe_load(path.read_text())
+    stages = {}
+    for stage in STAGES:
+        entry = (data.get("stages") or {}).get(stage)
+        if not isinstance(entry, dict):
+            raise ValueError(f"{path}: stages.{stage} is missing")
+        running, terminal = {}, {}
+        for name in RESIDUALS:
+            if name not in entry or not {"w", "w_f"} <= set(entry[name]):
+                raise ValueError(f"{path}: stages.{stage}.{name} needs w and w_f")
+            n = _components(name)
+            for key, out in (("w", running), ("w_f", terminal)):
+                value = np.broadcast_to(np.asarray(entry[name][key], float), (n,)).copy() \
+                    if name != "obstacle_repulsion" else np.asarray([entry[name][key]], float)
+                if value.shape[0] != n or np.any(value < 0) or not np.all(np.isfinite(value)):
+                    raise ValueError(f"{path}: stages.{stage}.{name}.{key} must be {n} "
+                                     f"non-negative numbers")
+                out[name] = value
+        stages[stage] = StageWeights(running, terminal)
+    scales = {name: float((data.get("scales") or {}).get(key, 1.0))
+              for name, key in (("pos_x", "pos"), ("pos_y", "pos"), ("pos_z", "pos"),
+                                ("upright", "upright"), ("ee_force", "ee_force"), ("rjl", "rjl"),
+                                ("rjv", "rjv"), ("obstacle_repulsion", "obstacle_repulsion"),
+                                ("control", "control"))}
+    if any(s <= 0 for s in scales.values()):
+        raise ValueError(f"{path}: scales must be positive")
+    return Weights(stages, scales, int(data.get("or_decay_steps", 800)))
+
+
+@dataclass
+class TaskTarget:
+    """What the cost asks for in the current stage."""
+
+    stage: str                         # one of STAGES
+    target: np.ndarray                 # (3,) goal position of the held object
+    repulsed: tuple[int, ...] = ()     # indices (into the model's objects) of the list G
+    or_steps_elapsed: int = 0          # MPC steps since INSERT began (for the OR decay)
+
+
+@dataclass
+class TrajectoryQuantities:
+    """What the residuals need along a trajectory of T + 1 states (and T controls)."""
+
+    held_pos: np.ndarray     # (T+1, 3)
+    held_zaxis: np.ndarray   # (T+1, 3)
+    tip_force: np.ndarray    # (T+1, 3) tip force sensor, site frame
+    q: np.ndarray            # (T+1, 7) arm joints
+    qd: np.ndarray           # (T+1, 7)
+    objects_xy: np.ndarray   # (T+1, N, 2) objects' positions
+    controls: np.ndarray     # (T, 7)
+
+
+class TaskCost:
+    """Residuals, weights and their Gauss-Newton derivatives for the packing task."""
+
+    def __init__(self, weights: Weights, held_weight_in_tip_frame: np.ndarray, nx: int,
+                 object_offset: int = 7):
+        self.weights = weights
+        self.tip_weight = np.asarray(held_weight_in_tip_frame, float)  # removed from ee_force
+        self.nx = nx
+        self.nq_r = nx // 2
+        self.object_offset = object_offset  # first reduced position index of object 0
+
+    def _weights_over_time(self, target: TaskTarget, T: int) -> dict[str, np.ndarray]:
+        stage = self.weights.stages[target.stage]
+        out = {}
+        for name in RESIDUALS:
+            w = np.repeat(stage.running[name][None, :], T + 1, axis=0)
+            w[T] = stage.terminal[name]
+            if name == "control":
+                w[T] = 0.0
+            out[name] = w
+        if target.repulsed:
+            z = max(1, self.weights.or_decay_steps)
+            steps = target.or_steps_elapsed + np.arange(T + 1)
+            decay = np.maximum(0.0, 1.0 - steps / z)
+            out["obstacle_repulsion"] = out["obstacle_repulsion"] * decay[:, None]
+        return out
+
+    def residuals(self, quantities: TrajectoryQuantities, target: TaskTarget):
+        """Residual blocks as {name: (T+1, n)} (control: last row zero)."""
+        qt = quantities
+        T = qt.controls.shape[0]
+        blocks = {
+            "pos_x": qt.held_pos[:, 0:1] - target.target[0],
+            "pos_y": qt.held_pos[:, 1:2] - target.target[1],
+            "pos_z": qt.held_pos[:, 2:3] - target.target[2],
+            "upright": qt.held_zaxis[:, :2],
+            "ee_force": qt.tip_force - self.tip_weight,
+            "rjl": np.cosh(qt.q - JOINT_MID) - 1.0,
+            "rjv": qt.qd,
+            "control": np.vstack([qt.controls, np.zeros((1, 7))]),
+        }
+        if target.repulsed:
+            d = qt.objects_xy[:, list(target.repulsed), :] - target.target[:2]
+            blocks["obstacle_repulsion"] = np.exp(-np.linalg.norm(d, axis=2))
+        else:
+            blocks["obstacle_repulsion"] = np.zeros((T + 1, 1))
+        return blocks
+
+    def total(self, quantities: TrajectoryQuantities, target: TaskTarget) -> float:
+        T = quantities.controls.shape[0]
+        blocks = self.residuals(quantities, target)
+        weights = self._weights_over_time(target, T)
+        cost = 0.0
+        for name, r in blocks.items():
+            w = weights[name]
+            if name == "obstacle_repulsion" and target.repulsed:
+                w = np.repeat(w, r.shape[1], axis=1)
+            cost += 0.5 * float(np.sum(w * (r / self.weights.scales[name]) ** 2))
+        return cost
+
+    def derivatives(self, quantities: TrajectoryQuantities, target: TaskTarget,
+                    sensor_jac_x: dict[str, np.ndarray], sensor_jac_u: dict[str, np.ndarray]):
+        """Gauss-Newton l_x (T+1, nx), l_u (T, nu), l_xx (T+1, nx, nx), l_uu (T, nu, nu),
+        l_ux (T, nu, nx). sensor_jac_*: {"held_pos", "held_zaxis", "tip_force"} ->
+        (T+1, 3, nx) and (T+1, 3, nu)."""
+        T = quantities.controls.shape[0]
+        nx, nu = self.nx, 7
+        blocks = self.residuals(quantities, target)
+        weights = self._weights_over_time(target, T)
+        rows_r, rows_jx, rows_ju, rows_w = [], [], [], []
+
+        def add(name, r, jx, ju, w):
+            scale = self.weights.scales[name]
+            rows_r.append(r / scale)
+            rows_jx.append(jx / scale)
+            rows_ju.append(ju / scale)
+            rows_w.append(w)
+
+        zeros_u = lambda n: np.zeros((T + 1, n, nu))
+        jp, jpu = sensor_jac_x["held_pos"], sensor_jac_u["held_pos"]
+        for axis, name in enumerate(("pos_x", "pos_y", "pos_z")):
+            add(name, blocks[name], jp[:, axis:axis + 1], jpu[:, axis:axis + 1], weights[name])
+        add("upright", blocks["upright"], sensor_jac_x["held_zaxis"][:, :2],
+            sensor_jac_u["held_zaxis"][:, :2], weights["upright"])
+        add("ee_force", blocks["ee_force"], sensor_jac_x["tip_force"],
+            sensor_jac_u["tip_force"], weights["ee_force"])
+        jx = np.zeros((T + 1, 7, nx))
+        idx = np.arange(7)
+        jx[:, idx, idx] = np.sinh(quantities.q - JOINT_MID)
+        add("rjl", blocks["rjl"], jx, zeros_u(7), weights["rjl"])
+        jx = np.zeros((T + 1, 7, nx))
+        jx[:, idx, self.nq_r + idx] = 1.0
+        add("rjv", blocks["rjv"], jx, zeros_u(7), weights["rjv"])
+        if target.repulsed:
+            r = blocks["obstacle_repulsion"]
+            n = r.shape[1]
+            jx = np.zeros((T + 1, n, nx))
+            for k, obj in enumerate(target.repulsed):
+                d = quantities.objects_xy[:, obj, :] - target.target[:2]
+                dist = np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+                col = self.object_offset + 3 * obj
+                jx[:, k, col:col + 2] = -(r[:, k] / dist)[:, None] * d
+            add("obstacle_repulsion", r, jx, zeros_u(n),
+                np.repeat(weights["obstacle_repulsion"], n, axis=1))
+        ju = np.zeros((T + 1, 7, nu))
+        ju[:, idx, idx] = 1.0
+        add("control", blocks["control"], np.zeros((T + 1, 7, nx)), ju, weights["control"])
+
+        r = np.concatenate(rows_r, axis=1)
+        jx = np.concatenate(rows_jx, axis=1)
+        ju = np.concatenate(rows_ju, axis=1)
+        w = np.concatenate(rows_w, axis=1)
+        wr = w * r
+        wjx = w[:, :, None] * jx
+        l_x = np.einsum("tr,trx->tx", wr, jx)
+        l_u = np.einsum("tr,tru->tu", wr[:T], ju[:T])
+        l_xx = np.matmul(jx.transpose(0, 2, 1), wjx)
+        l_uu = np.matmul(ju[:T].transpose(0, 2, 1), w[:T, :, None] * ju[:T])
+        l_ux = np.matmul(ju[:T].transpose(0, 2, 1), wjx[:T])
+        return l_x, l_u, l_xx, l_uu, l_ux

@@ -1,0 +1,297 @@
+"""iLQR over MuJoCo with finite-difference derivatives, built for contact-rich MPC.
+
+The optimiser state is reduced to what is stable under finite differences (see the notes'
+pitfall 1): the arm's joints and the container objects' positions, with their velocities
+(x = [q_arm, p_objects, qd_arm, v_objects]); the objects' rotational degrees of freedom are
+simulated but left out of the optimiser state. Per iteration:
+
+1. the nominal controls are rolled out from the current state (mujoco.rollout);
+2. dynamics and sensor derivatives come from mjd_transitionFD at every k-th step (the paper's
+   set-interval derivative skipping) on a thread pool, linearly interpolated in between;
+3. a backward pass with Levenberg-Marquardt regularisation on Q_uu;
+4. a line search over step sizes whose candidate controls follow the linearised feedback
+   (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out in one batch;
+   the best strictly better candidate is accepted, otherwise the regulariser grows.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from packitin_mpc.costs import TaskCost, TaskTarget, TrajectoryQuantities, Weights
+from packitin_sim import panda
+from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
+
+FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
+ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03)
+
+
+@dataclass
+class IterationStats:
+    cost: float                # cost of the accepted (or kept) trajectory
+    cost_reduction: float
+    step_size: float           # accepted alpha, 0 when nothing was accepted
+    regularization: float
+    derivative_time: float
+    backward_time: float
+    rollout_time: float
+    total_time: float
+
+
+class ILQR:
+    def __init__(self, world: World, weights: Weights, horizon: int = 100,
+                 derivative_interval: int = 10, threads: int = 2, fd_eps: float = 1e-6):
+        if world.options.held_mode != "rigid" or not world.options.task_sensors:
+            raise ValueError("the optimiser needs a nominal world (rigid pump, task sensors)")
+        self.world, self.model = world, world.model
+        m = self.model
+        self.T = int(horizon)
+        self.interval = max(1, int(derivative_interval))
+        self.eps = fd_eps
+        self.nu = m.nu
+        self.nstate = mujoco.mj_stateSize(m, FULL_STATE)
+        positions = list(world.arm_dof) + [int(d) + i for d in world.object_dof
+                                           for i in range(3)]
+        self.position_dofs = np.array(positions, dtype=int)
+        self.reduced = np.concatenate([self.position_dofs, m.nv + self.position_dofs])
+        self.nx = self.reduced.size
+        # Layout of a full-physics state: time, qpos, qvel, act, ...
+        self._qpos = slice(1, 1 + m.nq)
+        self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
+        self.sensor = {name: slice(int(m.sensor(name).adr[0]), int(m.sensor(name).adr[0]) + 3)
+                       for name in (HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, panda.TIP_FORCE_SENSOR)}
+        held_mass = float(m.body_subtreemass[world.held_body])
+        # At rest with the tool pointing down, the tip sensor reads the held object's weight
+        # along the tool axis: remove it so EE FORCE penalises contact forces only.
+        self.cost = TaskCost(weights, np.array([0.0, 0.0, -held_mass * 9.81]), self.nx)
+        self.u_low, self.u_high = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1]
+
+        self.threads = max(1, int(threads))
+        self._datas = [mujoco.MjData(m) for _ in range(self.threads)]
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._rollout = rollout.Rollout(nthread=self.threads if self.threads > 1 else 0)
+        self._rollout_datas = [mujoco.MjData(m) for _ in range(max(1, self.threads))]
+        self._scratch = mujoco.MjData(m)
+
+        self.U = np.zeros((self.T, self.nu))
+        self.X = np.zeros((self.T + 1, self.nstate))
+        self.S = np.zeros((self.T + 1, m.nsensordata))
+        self.K = np.zeros((self.T, self.nu, self.nx))
+        self.regularization = 1e-3
+        self.current_cost = np.inf
+
+    # ---- interface -------------------------------------------------------------------------
+    def reset_controls(self) -> None:
+        self.U[:] = 0.0
+
+    def shift(self, steps: int) -> None:
+        """Warm start after time moved on by `steps` model steps."""
+        if steps <= 0:
+            return
+        if steps >= self.T:
+            self.U[:] = 0.0
+            return
+        self.U[:-steps] = self.U[steps:]
+        self.U[-steps:] = 0.0
+
+    def full_state(self, data: mujoco.MjData) -> np.ndarray:
+        state = np.zeros(self.nstate)
+        mujoco.mj_getState(self.model, data, state, FULL_STATE)
+        return state
+
+    def iterate(self, x0: np.ndarray, target: TaskTarget) -> IterationStats:
+        """One iLQR iteration from full state x0; the result is in U (and X, S)."""
+        start = time.perf_counter()
+        self.X[0] = x0
+        self._rollout_nominal()
+        quantities = self._quantities(self.X, self.S, self.U)
+        cost_before = self.cost.total(quantities, target)
+
+        t0 = time.perf_counter()
+        A, B, Cx, Cu = self._derivatives()
+        derivative_time = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        jac_x = {key: Cx[:, self.sensor[name]] for key, name in (
+            ("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
+            ("tip_force", panda.TIP_FORCE_SENSOR))}
+        jac_u = {key: Cu[:, self.sensor[name]] for key, name in (
+            ("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
+            ("tip_force", panda.TIP_FORCE_SENSOR))}
+        l_x, l_u, l_xx, l_uu, l_ux = self.cost.derivatives(quantities, target, jac_x, jac_u)
+        k, K = self._backward(A, B, l_x, l_u, l_xx, l_uu, l_ux)
+        backward_time = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        accepted_alpha, best_cost = self._line_search(x0, k, K, A, B, target, cost_before)
+        rollout_time = time.perf_counter() - t0
+        self.current_cost = best_cost
+        return IterationStats(best_cost, cost_before - best_cost, accepted_alpha,
+                              self.regularization, derivative_time, backward_time, rollout_time,
+                              time.perf_counter() - start)
+
+    def held_position(self, t: int = 0) -> np.ndarray:
+        return self.S[t, self.sensor[HELD_POS_SENSOR]].copy()
+
+    def planned_arm(self) -> tuple[np.ndarray, np.ndarray]:
+        """Planned arm positions and velocities (T+1, 7)."""
+        qpos = self.X[:, self._qpos][:, self.world.arm_qpos]
+        qvel = self.X[:, self._qvel][:, self.world.arm_dof]
+        return qpos, qvel
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+        self._rollout.close()
+
+    # ---- pieces ------------------------------------------------------------------------------
+    def _run_rollouts(self, x0: np.ndarray, controls: np.ndarray):
+        """Batched open-loop rollouts: controls (n, T, nu) -> states (n, T, nstate), sensors."""
+        states, sensors = self._rollout.rollout(
+            self.model, self._rollout_datas, x0[None, :], controls,
+            initial_warmstart=np.zeros((1, self.model.nv)))
+        return states, sensors
+
+    def _terminal_sensors(self, x: np.ndarray) -> np.ndarray:
+        d = self._scratch
+        mujoco.mj_setState(self.model, d, x, FULL_STATE)
+        mujoco.mj_forward(self.model, d)
+        return d.sensordata.copy()
+
+    def _rollout_nominal(self) -> None:
+        states, sensors = self._run_rollouts(self.X[0], self.U[None])
+        self.X[1:] = states[0]
+        self.S[:-1] = sensors[0]
+        self.S[-1] = self._terminal_sensors(self.X[-1])
+
+    def _quantities(self, X, S, U) -> TrajectoryQuantities:
+        w = self.world
+        qpos = X[:, self._qpos]
+        qvel = X[:, self._qvel]
+        objects = qpos[:, w.object_qpos[:, None] + np.arange(2)] if w.object_qpos.size else \
+            np.zeros((X.shape[0], 0, 2))
+        return TrajectoryQuantities(
+            held_pos=S[:, self.sensor[HELD_POS_SENSOR]],
+            held_zaxis=S[:, self.sensor[HELD_ZAXIS_SENSOR]],
+            tip_force=S[:, self.sensor[panda.TIP_FORCE_SENSOR]],
+            q=qpos[:, w.arm_qpos], qd=qvel[:, w.arm_dof], objects_xy=objects, controls=U)
+
+    def _fd_at(self, t: int, worker: int):
+        m, d = self.model, self._datas[worker]
+        mujoco.mj_setState(m, d, self.X[t], FULL_STATE)
+        d.ctrl[:] = self.U[min(t, self.T - 1)]
+        n = 2 * m.nv + m.na
+        A = np.zeros((n, n))
+        B = np.zeros((n, self.nu))
+        C = np.zeros((m.nsensordata, n))
+        D = np.zeros((m.nsensordata, self.nu))
+        mujoco.mjd_transitionFD(m, d, self.eps, False, A, B, C, D)
+        r = self.reduced
+        return A[np.ix_(r, r)], B[r], C[:, r], D
+
+    def _derivatives(self):
+        """A, B for t < T and C (sensor/state), D (sensor/control) for t <= T, from knots."""
+        knots = sorted(set(range(0, self.T, self.interval)) | {self.T - 1, self.T})
+        if self._pool is None:
+            results = [self._fd_at(t, 0) for t in knots]
+        else:
+            # One job per worker, each over its share of the knots with its own MjData
+            # (mjd_transitionFD releases the GIL, so the workers run in parallel).
+            shares = [knots[w::self.threads] for w in range(self.threads)]
+            jobs = [self._pool.submit(lambda ts, w: [self._fd_at(t, w) for t in ts], share, w)
+                    for w, share in enumerate(shares)]
+            by_knot = {}
+            for share, job in zip(shares, jobs, strict=True):
+                by_knot.update(zip(share, job.result(), strict=True))
+            results = [by_knot[t] for t in knots]
+        A = _interpolate(knots, [r[0] for r in results], self.T)
+        B = _interpolate(knots, [r[1] for r in results], self.T)
+        C = _interpolate(knots, [r[2] for r in results], self.T + 1)
+        D = _interpolate(knots, [r[3] for r in results], self.T + 1)
+        return A, B, C, D
+
+    def _backward(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):
+        T, nx, nu = self.T, self.nx, self.nu
+        while True:
+            V_x, V_xx = l_x[T].copy(), l_xx[T].copy()
+            k = np.zeros((T, nu))
+            K = np.zeros((T, nu, nx))
+            ok = True
+            for t in range(T - 1, -1, -1):
+                At, Bt = A[t], B[t]
+                Q_x = l_x[t] + At.T @ V_x
+                Q_u = l_u[t] + Bt.T @ V_x
+                VA = V_xx @ At
+                Q_xx = l_xx[t] + At.T @ VA
+                Q_ux = l_ux[t] + Bt.T @ VA
+                Q_uu = l_uu[t] + Bt.T @ V_xx @ Bt
+                Q_uu_reg = Q_uu + self.regularization * np.eye(nu)
+                try:
+                    L = np.linalg.cholesky(Q_uu_reg)
+                except np.linalg.LinAlgError:
+                    ok = False
+                    break
+                solve = lambda rhs, L=L: np.linalg.solve(L.T, np.linalg.solve(L, rhs))
+                k[t] = -solve(Q_u)
+                K[t] = -solve(Q_ux)
+                V_x = Q_x + K[t].T @ Q_uu @ k[t] + K[t].T @ Q_u + Q_ux.T @ k[t]
+                V_xx = Q_xx + K[t].T @ Q_uu @ K[t] + K[t].T @ Q_ux + Q_ux.T @ K[t]
+                V_xx = 0.5 * (V_xx + V_xx.T)
+                if not (np.all(np.isfinite(V_x)) and np.all(np.isfinite(V_xx))):
+                    ok = False
+                    break
+            if ok:
+                self.K = K
+                return k, K
+            self.regularization = min(1e8, max(1e-6, self.regularization * 10.0))
+            if self.regularization >= 1e8:
+                return np.zeros((T, nu)), np.zeros((T, nu, nx))
+
+    def _line_search(self, x0, k, K, A, B, target, cost_before):
+        n = len(ALPHAS)
+        alphas = np.array(ALPHAS)
+        dx = np.zeros((n, self.nx))
+        candidates = np.zeros((n, self.T, self.nu))
+        for t in range(self.T):
+            du = alphas[:, None] * k[t] + dx @ K[t].T
+            u = np.clip(self.U[t] + du, self.u_low, self.u_high)
+            candidates[:, t] = u
+            dx = dx @ A[t].T + (u - self.U[t]) @ B[t].T
+        states, sensors = self._run_rollouts(x0, candidates)
+        best, best_cost = None, cost_before
+        for i in range(n):
+            X = np.vstack([x0[None], states[i]])
+            S = np.vstack([sensors[i], self._terminal_sensors(X[-1])[None]])
+            cost = self.cost.total(self._quantities(X, S, candidates[i]), target)
+            if np.isfinite(cost) and cost < best_cost:
+                best, best_cost = (i, X, S), cost
+        if best is None:
+            self.regularization = min(1e8, self.regularization * 10.0)
+            return 0.0, cost_before
+        i, X, S = best
+        self.U[:] = candidates[i]
+        self.X[:], self.S[:] = X, S
+        self.regularization = max(1e-6, self.regularization / 3.0)
+        return float(alphas[i]), best_cost
+
+
+def _interpolate(knots: list[int], values: list[np.ndarray], length: int) -> np.ndarray:
+    """Linear interpolation of matrices given at knot steps, for steps 0..length-1."""
+    out = np.empty((length, *values[0].shape))
+    knots_arr = np.array(knots)
+    stacked = np.stack(values)
+    for t in range(length):
+        j = int(np.searchsorted(knots_arr, t, side="right")) - 1
+        j = min(max(j, 0), len(knots) - 1)
+        if knots[j] == t or j == len(knots) - 1:
+            out[t] = stacked[j]
+        else:
+            a = (t - knots[j]) / (knots[j + 1] - knots[j])
+            out[t] = (1 - a) * stacked[j] + a * stacked[j + 1]
+    return out

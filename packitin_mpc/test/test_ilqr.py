@@ -1,0 +1,78 @@
+"""The iLQR core: derivative skipping, convergence in free space, monotone accepted cost."""
+
+import numpy as np
+import pytest
+
+from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
+from packitin_mpc.costs import TaskTarget, load_weights
+from packitin_mpc.ilqr import ILQR
+from packitin_sim.catalogue import load_catalogue
+from packitin_sim.emulator import Emulator
+from packitin_sim.scene import upright_scene
+from packitin_sim.world import World, WorldOptions, nominal_options
+
+PRE_PACK_TARGET = np.array([0.5, -0.05, 0.1825])
+
+
+@pytest.fixture(scope="module")
+def free_space_world():
+    scene = upright_scene([])
+    return World(scene, nominal_options(task_sensors=True, include_objects=False))
+
+
+def derivatives_along_a_motion(world, interval):
+    reference = ILQR(world, load_weights(), derivative_interval=1)
+    x0 = reference.full_state(world.data)
+    for _ in range(3):  # a smooth, moving trajectory to linearise about
+        reference.iterate(x0, TaskTarget("PRE_PACK", PRE_PACK_TARGET))
+    optimizer = ILQR(world, load_weights(), derivative_interval=interval)
+    optimizer.U[:] = reference.U
+    optimizer.X[0] = x0
+    optimizer._rollout_nominal()
+    return optimizer._derivatives()
+
+
+def test_skipped_derivatives_agree_with_full_ones_on_a_smooth_segment(free_space_world):
+    full = derivatives_along_a_motion(free_space_world, 1)
+    for interval in (5, 10):
+        skipped = derivatives_along_a_motion(free_space_world, interval)
+        for name, a, b in zip("ABCD", full, skipped, strict=True):
+            error = np.linalg.norm(a - b) / np.linalg.norm(a)
+            # Stated tolerance (Frobenius norm over the horizon, free motion): dynamics A, B
+            # within 1 %; sensor Jacobians C, D (the tip force follows accelerations) 10 %.
+            assert error < (0.01 if name in "AB" else 0.10), (interval, name, error)
+
+
+def test_accepted_iterations_never_increase_the_cost(free_space_world):
+    optimizer = ILQR(free_space_world, load_weights(), derivative_interval=10)
+    x0 = optimizer.full_state(free_space_world.data)
+    target = TaskTarget("PRE_PACK", PRE_PACK_TARGET)
+    costs = []
+    for _ in range(8):
+        stats = optimizer.iterate(x0, target)
+        costs.append(stats.cost)
+        assert stats.cost_reduction >= 0.0
+    assert all(b <= a + 1e-9 for a, b in zip(costs, costs[1:], strict=False)), costs
+    assert costs[-1] < costs[0]
+
+
+def test_free_space_reaching_gets_the_object_to_the_container_base():
+    """MPC against the emulated robot: PRE-PACK, INSERT, then FINE-TUNE in an empty crate."""
+    scene = upright_scene([])
+    emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
+    mpc = PackingMPC(scene, MPCOptions(uninformed_physics=True))
+    pack = np.array([0.5, -0.05, 0.01 + 0.105 / 2])
+    mpc.set_goal(pack, [])
+    result = ClosedLoop(emulator, mpc).run(time_limit=8.0, stop_at_fine_tune=True)
+    assert result.outcome == "success", result
+    assert result.reached_fine_tune_at < 8.0
+    assert result.final_distance < 0.03
+
+
+def test_a_goal_outside_the_container_is_refused():
+    scene = upright_scene([(load_catalogue().get("tuna_can"), (0.62, 0.08))])
+    mpc = PackingMPC(scene, MPCOptions())
+    with pytest.raises(ValueError, match="outside the container"):
+        mpc.set_goal(np.array([0.9, 0.0, 0.06]), [])
+    with pytest.raises(ValueError, match="finite"):
+        mpc.set_goal(np.array([np.nan, 0.0, 0.06]), [])

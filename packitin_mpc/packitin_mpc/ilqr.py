@@ -61,6 +61,9 @@ class ILQR:
         self.position_dofs = np.array(positions, dtype=int)
         self.reduced = np.concatenate([self.position_dofs, m.nv + self.position_dofs])
         self.nx = self.reduced.size
+        n_arm = len(world.arm_dof)
+        half = self.nx // 2
+        self._arm_rows = np.r_[0:n_arm, half:half + n_arm]  # arm q and qd in the reduced state
         # Layout of a full-physics state: time, qpos, qvel, act, ...
         self._qpos = slice(1, 1 + m.nq)
         self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
@@ -256,13 +259,18 @@ class ILQR:
     def _line_search(self, x0, k, K, A, B, target, cost_before):
         n = len(ALPHAS)
         alphas = np.array(ALPHAS)
-        dx = np.zeros((n, self.nx))
+        # Feedback acts on the arm's own deviation only, propagated by the arm block of the
+        # linearisation: the objects' rows of A are stiff wherever they rest in contact
+        # (entries of several hundred at eps 1e-6), and feeding their predicted deviations
+        # back would saturate the torques.
+        arm = self._arm_rows
+        dx = np.zeros((n, arm.size))
         candidates = np.zeros((n, self.T, self.nu))
         for t in range(self.T):
-            du = alphas[:, None] * k[t] + dx @ K[t].T
+            du = alphas[:, None] * k[t] + dx @ K[t][:, arm].T
             u = np.clip(self.U[t] + du, self.u_low, self.u_high)
             candidates[:, t] = u
-            dx = dx @ A[t].T + (u - self.U[t]) @ B[t].T
+            dx = dx @ A[t][np.ix_(arm, arm)].T + (u - self.U[t]) @ B[t][arm].T
         states, sensors = self._run_rollouts(x0, candidates)
         best, best_cost = None, cost_before
         for i in range(n):

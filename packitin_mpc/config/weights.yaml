@@ -22,6 +22,10 @@ scales:
   obstacle_repulsion: 1.0
   control: 10.0
 or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
+# Deviations from the paper's Table, measured in closed loop against the emulator:
+# - rjl running weight 0.01 instead of 0.1: with quadratic norms over 100 steps, 0.1 held the
+#   carton 3-4 cm short of the pre-pack pose (joint 7 starts 0.8 rad from its midpoint);
+# - FINE_TUNE rjv 0.02 / 1.0 instead of 0: without any velocity cost the wrist spun freely.
 stages:
   PRE_PACK:
     pos_x: {w: 2.0, w_f: 100.0}

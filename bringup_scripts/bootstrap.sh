@@ -15,6 +15,10 @@ python_packages=(packitin_sim packitin_planner packitin_mpc packitin_estimator p
 
 die() { echo "bootstrap: $*" >&2; exit 1; }
 
+# One bootstrap at a time (parallel test runs, a demo started while tests run).
+exec 9>"$repo/.bootstrap.lock"
+flock 9
+
 # A Python 3.12 that really runs: pyenv shims exist for versions that are not selected.
 is_python312() { [[ -n "$1" ]] && "$1" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' >/dev/null 2>&1; }
 

@@ -27,7 +27,7 @@ def test_bootstrap_names_the_missing_python_in_one_line(tmp_path):
     shutil.copy(REPO / "bringup_scripts" / "bootstrap.sh", checkout / "bringup_scripts")
     fake_bin = tmp_path / "bin"
     fake_bin.mkdir()
-    for tool in ("bash", "dirname", "sha256sum", "cut", "cat", "rm", "mkdir"):
+    for tool in ("bash", "dirname", "sha256sum", "cut", "cat", "rm", "mkdir", "flock"):
         os.symlink(shutil.which(tool), fake_bin / tool)
     env = {"PATH": str(fake_bin), "HOME": str(tmp_path), "PYTHON": "/nonexistent/python3.12"}
     bootstrap = checkout / "bringup_scripts" / "bootstrap.sh"

@@ -64,6 +64,10 @@ class ILQR:
         n_arm = len(world.arm_dof)
         half = self.nx // 2
         self._arm_rows = np.r_[0:n_arm, half:half + n_arm]  # arm q and qd in the reduced state
+        self._robot_bodies = {b for b in range(1, m.nbody)
+                              if m.body(b).name in world.robot_body_names
+                              or b == world.held_body}
+        self._object_body_index = {int(b): i for i, b in enumerate(world.object_bodies)}
         # Layout of a full-physics state: time, qpos, qvel, act, ...
         self._qpos = slice(1, 1 + m.nq)
         self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
@@ -194,9 +198,45 @@ class ILQR:
         B = np.zeros((n, self.nu))
         C = np.zeros((m.nsensordata, n))
         D = np.zeros((m.nsensordata, self.nu))
+        mujoco.mj_forward(m, d)  # contacts of this state, for _quasi_static below
+        untouched = self._untouched_objects(d)
         mujoco.mjd_transitionFD(m, d, self.eps, False, A, B, C, D)
         r = self.reduced
-        return A[np.ix_(r, r)], B[r], C[:, r], D
+        A_r, B_r = A[np.ix_(r, r)], B[r]
+        self._quasi_static(A_r, B_r, untouched)
+        return A_r, B_r, C[:, r], D
+
+    def _untouched_objects(self, d: mujoco.MjData) -> list[int]:
+        """Objects that neither the robot nor, through other objects, its pushes reach."""
+        touched_bodies = set(self._robot_bodies)
+        geom_body = self.model.geom_bodyid
+        pairs = [(int(geom_body[g1]), int(geom_body[g2]))
+                 for g1, g2 in zip(d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon],
+                                   strict=True)]
+        grew = True
+        while grew:  # contact graph closure from the robot, through movable objects
+            grew = False
+            for a, b in pairs:
+                if (a in touched_bodies) != (b in touched_bodies):
+                    other = b if a in touched_bodies else a
+                    if other in self._object_body_index:
+                        touched_bodies.add(other)
+                        grew = True
+        return [i for body, i in self._object_body_index.items() if body not in touched_bodies]
+
+    def _quasi_static(self, A: np.ndarray, B: np.ndarray, objects: list[int]) -> None:
+        """Replace the finite-difference rows of resting, untouched objects by 'stays put':
+        at eps 1e-6 their rows are dominated by the contact solver's stiction (entries of
+        several hundred that change from step to step), which no push of the robot causes."""
+        half, dt = self.nx // 2, self.model.opt.timestep
+        for i in objects:
+            cols = 7 + 3 * i + np.arange(3)
+            for rows in (cols, half + cols):
+                A[rows, :] = 0.0
+                B[rows, :] = 0.0
+            A[cols, cols] = 1.0
+            A[cols, half + cols] = dt
+            A[half + cols, half + cols] = 0.0  # a resting object's velocity dies out
 
     def _derivatives(self):
         """A, B for t < T and C (sensor/state), D (sensor/control) for t <= T, from knots."""

@@ -62,7 +62,7 @@ class PackingMPC:
         self.options = options
         self.world = World(scene, nominal_options(options.timestep,
                                                   not options.uninformed_physics,
-                                                  task_sensors=True))
+                                                  task_sensors=True, object_joints="slide"))
         self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
                               options.derivative_interval, options.threads)
         self.task: PackingTask | None = None
@@ -101,14 +101,11 @@ class PackingMPC:
         for name, qadr, dadr in zip(w.object_names, w.object_qpos, w.object_dof, strict=True):
             if name in measured.objects:
                 pos, quat = measured.objects[name]
-                d.qpos[qadr:qadr + 3], d.qpos[qadr + 3:qadr + 7] = pos, quat
+                d.qpos[qadr:qadr + 3] = pos
+                # The model's objects only translate: they keep the measured orientation.
+                w.set_object_orientation(name, quat)
             if name in measured.object_velocities:
-                velocity = measured.object_velocities[name]  # world (angular, linear)
-                d.qvel[dadr:dadr + 3] = velocity[3:]
-                # free joints take angular velocity in the body frame
-                rot = np.zeros(9)
-                mujoco.mju_quat2Mat(rot, d.qpos[qadr + 3:qadr + 7])
-                d.qvel[dadr + 3:dadr + 6] = rot.reshape(3, 3).T @ velocity[:3]
+                d.qvel[dadr:dadr + 3] = measured.object_velocities[name][3:]  # linear, world
         return self.optimizer.full_state(d)
 
     def held_position(self, x: np.ndarray) -> np.ndarray:

@@ -17,7 +17,8 @@ PRE_PACK_TARGET = np.array([0.5, -0.05, 0.1825])
 @pytest.fixture(scope="module")
 def free_space_world():
     scene = upright_scene([])
-    return World(scene, nominal_options(task_sensors=True, include_objects=False))
+    return World(scene, nominal_options(task_sensors=True, include_objects=False,
+                                        object_joints="slide"))
 
 
 def derivatives_along_a_motion(world, interval):

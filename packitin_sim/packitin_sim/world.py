@@ -56,14 +56,19 @@ class WorldOptions:
     # compensation (Franka's torque interface compensates gravity and friction, imperfectly).
     joint_friction: float = 0.1
     task_sensors: bool = False      # held-object position and z-axis sensors (MPC residuals)
+    # "free": the container's objects are free bodies. "slide": they only translate (three
+    # world-aligned slide joints; their orientation is a geom property, set from measurements)
+    # — the MPC's model: rotations of resting objects are what makes finite differences explode.
+    object_joints: str = "free"
 
 
 def nominal_options(timestep: float = 0.006, include_objects: bool = True,
-                    task_sensors: bool = False) -> WorldOptions:
+                    task_sensors: bool = False, object_joints: str = "free") -> WorldOptions:
     """The model the planner and the MPC optimise over: rigid pump, no friction in the joints
     (the robot compensates it), no mismatch: the nominal values of the catalogue."""
     return WorldOptions(timestep=timestep, held_mode="rigid", include_objects=include_objects,
-                        joint_friction=0.0, task_sensors=task_sensors)
+                        joint_friction=0.0, task_sensors=task_sensors,
+                        object_joints=object_joints)
 
 
 def apply_mismatch(scene: Scene, mismatch: Mismatch) -> Scene:
@@ -100,10 +105,15 @@ class World:
         self.nozzle_body = m.body(panda.NOZZLE_BODY).id
         self.object_names = self.scene.object_names if options.include_objects else []
         self.object_bodies = np.array([m.body(n).id for n in self.object_names], dtype=int)
-        self.object_qpos = np.array([m.joint(f"{n}_joint").qposadr[0]
+        # First qpos / dof address of each object's joint(s): a free joint (pos, quat) or three
+        # consecutive slide joints (x, y, z); either way the position comes first.
+        first_joint = "_joint" if options.object_joints == "free" else "_slide_x"
+        self.object_qpos = np.array([m.joint(n + first_joint).qposadr[0]
                                      for n in self.object_names], dtype=int)
-        self.object_dof = np.array([m.joint(f"{n}_joint").dofadr[0]
+        self.object_dof = np.array([m.joint(n + first_joint).dofadr[0]
                                     for n in self.object_names], dtype=int)
+        self.object_geoms = np.array([m.geom(f"{n}_geom").id for n in self.object_names],
+                                     dtype=int)
         self.held_name = self.scene.object_to_pack if options.held_mode != "none" else None
         self.held_body = m.body(self.held_name).id if self.held_name else -1
         self.held_qpos = self.held_dof = None
@@ -130,6 +140,9 @@ class World:
         m, d = self.model, mujoco.MjData(self.model)
         qpos = m.qpos0.copy()
         qpos[self.arm_qpos] = panda.HOME_QPOS
+        if self.options.object_joints == "slide":
+            for name, adr in zip(self.object_names, self.object_qpos, strict=True):
+                qpos[adr:adr + 3] = self.scene.placed(name).pos
         if self.held_qpos is not None:
             d.qpos[:] = qpos
             mujoco.mj_kinematics(m, d)
@@ -149,10 +162,21 @@ class World:
         return d
 
     def object_pose(self, name: str, data: mujoco.MjData | None = None):
-        """(pos, quat wxyz) of an object body in the world frame."""
+        """(pos, quat wxyz) of an object in the world frame."""
         d = self.data if data is None else data
         body = self.model.body(name).id
+        if self.options.object_joints == "slide" and name in self.object_names:
+            geom = self.model.geom(f"{name}_geom").id
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, d.geom_xmat[geom])
+            return d.xpos[body].copy(), quat
         return d.xpos[body].copy(), d.xquat[body].copy()
+
+    def set_object_orientation(self, name: str, quat) -> None:
+        """Slide-joint models: turn an object's geom to a measured orientation (world)."""
+        if self.options.object_joints != "slide":
+            raise ValueError("only objects on slide joints take their orientation this way")
+        self.model.geom_quat[self.model.geom(f"{name}_geom").id] = quat
 
     def arm_state(self, data: mujoco.MjData | None = None) -> tuple[np.ndarray, np.ndarray]:
         d = self.data if data is None else data
@@ -204,8 +228,13 @@ def held_pose_under_tip(model: mujoco.MjModel, data: mujoco.MjData,
 
 
 def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
-    spec = build_scene_spec(scene, include_objects=options.include_objects,
-                            timestep=options.timestep)
+    if options.object_joints not in ("free", "slide"):
+        raise ValueError(f"object_joints must be free or slide, got {options.object_joints!r}")
+    spec = build_scene_spec(scene, include_objects=options.include_objects
+                            and options.object_joints == "free", timestep=options.timestep)
+    if options.include_objects and options.object_joints == "slide":
+        for placed in scene.placed_objects:
+            _add_sliding_object(spec, scene.spec(placed.name), placed.name, placed.quat)
     panda.set_sim_options(spec)
     spec.option.timestep = options.timestep
     spec.option.jacobian = mujoco.mjtJacobian.mjJAC_DENSE  # pump force reads efc_J rows
@@ -235,6 +264,15 @@ def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
         spec.add_exclude(bodyname1=tool_body, bodyname2=held.name)
     _add_task_sensors(spec, held.name, options)
     return spec
+
+
+def _add_sliding_object(spec: mujoco.MjSpec, obj, name: str, quat) -> None:
+    """An object that translates along world x, y, z; its geom carries the orientation."""
+    body = add_object(spec, obj, name, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), free=False)
+    for axis, direction in zip("xyz", np.eye(3), strict=True):
+        body.add_joint(name=f"{name}_slide_{axis}", type=mujoco.mjtJoint.mjJNT_SLIDE,
+                       axis=direction.tolist())
+    body.geoms[0].quat = list(quat)
 
 
 HELD_POS_SENSOR = "held_pos"

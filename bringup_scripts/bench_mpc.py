@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""Benchmark: MPC replans per second at T = 100 with five objects in the container.
+
+Runs the MPC in closed loop against the ROS-free emulator on a generated scene (PRE-PACK
+towards the container's centre, so trajectories move) and times one iLQR iteration per cycle,
+with the default derivative skipping and, in the same run, with derivatives at every step.
+Reports the median iteration time, its phases and the replans per second. Ends with one JSON
+line. Usage: bench_mpc.py [--cycles 60] [--seed 0] [--interval 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ros_isolation  # noqa: E402
+
+ros_isolation.isolate_this_process()
+
+import numpy as np  # noqa: E402
+
+from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
+from packitin_sim.emulator import Emulator  # noqa: E402
+from packitin_sim.scene import generate_scene  # noqa: E402
+from packitin_sim.world import World, WorldOptions  # noqa: E402
+
+
+def measure(scene, interval: int, cycles: int) -> dict:
+    emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
+    mpc = PackingMPC(scene, MPCOptions(derivative_interval=interval))
+    centre = np.array(scene.container.pos) + [0.0, 0.0, 0.5 * scene.object_to_pack_spec.height]
+    mpc.set_goal(centre, [])
+    stats = []
+    loop = ClosedLoop(emulator, mpc)
+    loop.run(time_limit=cycles * loop.cycle, on_cycle=lambda plan, _: stats.append(plan.stats))
+    stats = stats[2:]  # the first cycles include allocation and warm-up
+    median = lambda key: statistics.median(getattr(s, key) for s in stats)
+    total = median("total_time")
+    return {"interval": interval, "cycles": len(stats), "iteration_ms": round(total * 1e3, 2),
+            "derivatives_ms": round(median("derivative_time") * 1e3, 2),
+            "backward_ms": round(median("backward_time") * 1e3, 2),
+            "rollouts_ms": round(median("rollout_time") * 1e3, 2),
+            "replans_per_s": round(1.0 / total, 1)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="MPC replans per second, T = 100.")
+    parser.add_argument("--cycles", type=int, default=60, help="MPC cycles per setting")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed")
+    parser.add_argument("--interval", type=int, default=10, help="default derivative interval")
+    args = parser.parse_args()
+    if args.cycles < 5 or args.interval < 1:
+        raise SystemExit("bench_mpc: --cycles must be >= 5 and --interval >= 1")
+    scene = generate_scene(args.seed)
+    print(f"scene seed {args.seed}: {len(scene.placed_objects)} objects, T = 100, dt = 0.006")
+    results = [measure(scene, args.interval, args.cycles), measure(scene, 1, args.cycles)]
+    for r in results:
+        print(f"derivatives every {r['interval']:2d} step(s): {r['iteration_ms']:6.1f} ms per "
+              f"iteration (FD {r['derivatives_ms']:.1f}, backward {r['backward_ms']:.1f}, "
+              f"rollouts {r['rollouts_ms']:.1f}) -> {r['replans_per_s']:.1f} replans/s")
+    default, every_step = results
+    speedup = every_step["iteration_ms"] / default["iteration_ms"]
+    print(f"skipping speed-up: {speedup:.2f}x")
+    print(json.dumps({"benchmark": "mpc", "scene_seed": args.seed, "objects":
+                      len(scene.placed_objects), "default": default, "every_step": every_step,
+                      "speedup_vs_every_step": round(speedup, 2), "goal_replans_per_s": 25.0,
+                      "goal_met": default["replans_per_s"] >= 25.0}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,715 @@
+"""The MPC node: the /pack_object action over the ROS-free PackingMPC (controller.py).
+
+The model is built from the latched /scene (and rebuilt on every new scene). A PackObject goal
+sets the task; an optimiser thread then runs MPC cycles back to back, each from the latest
+joint state and object states (kept in thread-safe holders by the subscriptions: the thread
+never waits on a ROS callback): one iLQR iteration, the plan published on /joint_trajectory
+stamped with the state's time (sim time), TaskStatus on /mpc/status, MpcDiagnostics on
+/mpc/diagnostics and the action's feedback.
+
+A goal ends with SUCCESS when the task reaches FINE-TUNE (the paper's success; with
+continue_to_done the node keeps going until DONE or the time limit), TIMEOUT after its time
+limit of sim time, FORCE_FAILURE when /robot_status reports a force stop, OBJECT_DETACHED when
+/pump/state reports the object lost, ABORTED on cancel, preemption by a new goal, a new scene or
+an optimiser error. After the end the node publishes one hold trajectory (the current joint
+positions, zero velocity and effort).
+
+Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
+is no scene or state yet, when its frame is not the world frame, or when the pack position is
+outside the container. A NaN, incomplete or stale state skips the cycle (throttled warning) and
+commands a hold at the last good joint position.
+
+Run: packitin_mpc --ros-args --params-file <share>/config/mpc.yaml
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Pose, WrenchStamped
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from packitin_mpc import costs
+from packitin_mpc.controller import MeasuredState, MPCOptions, PackingMPC, Plan, plan_points
+from packitin_mpc.costs import load_weights
+from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, StageThresholds
+from packitin_msgs.action import PackObject
+from packitin_msgs.msg import (
+    MpcDiagnostics,
+    ObjectStateArray,
+    PumpState,
+    RobotStatus,
+    SceneDescription,
+    TaskStatus,
+)
+from packitin_planner.scene_msg import scene_from_description
+from packitin_sim import panda
+from packitin_sim.catalogue import load_catalogue
+from packitin_sim.ros_util import declare, from_pose, from_time, set_stamp
+
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+# Sensor streams: best effort matches reliable and best-effort publishers alike.
+SENSOR = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                    reliability=ReliabilityPolicy.BEST_EFFORT)
+WORLD_FRAMES = ("", "world")
+STAGES = {PRE_PACK: TaskStatus.STAGE_PRE_PACK, INSERT: TaskStatus.STAGE_INSERT,
+          FINE_TUNE: TaskStatus.STAGE_FINE_TUNE, DONE: TaskStatus.STAGE_DONE}
+OUTCOME_NAMES = {TaskStatus.OUTCOME_RUNNING: "running", TaskStatus.OUTCOME_SUCCESS: "success",
+                 TaskStatus.OUTCOME_TIMEOUT: "timeout",
+                 TaskStatus.OUTCOME_FORCE_FAILURE: "force failure",
+                 TaskStatus.OUTCOME_OBJECT_DETACHED: "object detached",
+                 TaskStatus.OUTCOME_ABORTED: "aborted"}
+QUATERNION_TOLERANCE = 0.05  # | |q| - 1 | beyond which an object orientation is not a rotation
+REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is averaged
+HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
+BAD_STATE_RETRY = 0.02       # s of wall time before retrying after a skipped cycle
+
+
+# ---- thread-safe inputs ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class JointSample:
+    stamp: float          # s (sim time)
+    q: np.ndarray
+    qd: np.ndarray
+    received: float       # time.monotonic() at arrival
+
+
+@dataclass(frozen=True)
+class ObjectsSample:
+    stamp: float
+    poses: dict           # name -> (pos, quat wxyz)
+    velocities: dict      # name -> (6,) world (angular, linear)
+
+
+class Latest:
+    """The latest value of an input, written by a callback and read by the optimiser thread."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._value = None
+
+    def set(self, value) -> None:
+        with self._lock:
+            self._value = value
+
+    def get(self):
+        with self._lock:
+            return self._value
+
+
+@dataclass
+class Episode:
+    """One accepted goal, from acceptance to its result."""
+
+    request: object                       # PackObject.Goal (the one the goal handle carries)
+    pack_position: np.ndarray
+    pack_pose: Pose
+    collision_objects: list[str]
+    time_limit: float
+    task: object                          # the PackingTask set_goal made for this goal
+    goal_handle: object = None
+    start_time: float | None = None       # s (sim): the first cycle's state stamp
+    execution_time: float = 0.0
+    stage: str = PRE_PACK
+    reached_fine_tune: bool = False
+    held_position: np.ndarray | None = None
+    force_sum: float = 0.0
+    force_count: int = 0
+    cancel_requested: bool = False
+    force_stop: str | None = None         # fault text once a force stop was reported
+    detached: str | None = None           # error text once the pump reported a detachment
+    outcome: int = TaskStatus.OUTCOME_RUNNING
+    message: str = ""
+    done: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def finished(self) -> bool:
+        return self.outcome != TaskStatus.OUTCOME_RUNNING
+
+    def distance(self) -> float:
+        if self.held_position is None:
+            return math.nan
+        return float(np.linalg.norm(self.held_position - self.pack_position))
+
+    def mean_force(self) -> float:
+        return self.force_sum / self.force_count if self.force_count else 0.0
+
+
+def to_duration(seconds: float) -> Duration:
+    sec = math.floor(seconds)
+    return Duration(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+
+
+def default_weights_file() -> str:
+    """The packaged weights: next to the sources (editable installs) or in share/."""
+    if Path(costs.DEFAULT_WEIGHTS).is_file():
+        return str(costs.DEFAULT_WEIGHTS)
+    from ament_index_python.packages import get_package_share_directory
+
+    return str(Path(get_package_share_directory("packitin_mpc")) / "config" / "weights.yaml")
+
+
+class MpcNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("mpc", **kwargs)
+        p = lambda *a, **k: declare(self, *a, read_only=True, **k)
+        th = StageThresholds()
+        self.params = dict(
+            horizon=p("horizon", 100, "T: model steps of the optimised trajectory", low=2,
+                      high=10000),
+            timestep=p("timestep", 0.006, "s, dt of the MPC's model (T dt = 0.6 s in the paper)",
+                       low=0.0005, high=0.05),
+            derivative_interval=p("derivative_interval", 10, "dynamics derivatives every k-th "
+                                  "step, interpolated in between", low=1, high=10000),
+            threads=p("threads", 2, "threads for derivatives and rollouts", low=1, high=256),
+            iterations_per_cycle=p("iterations_per_cycle", 1, "iLQR iterations per published "
+                                   "trajectory", low=1, high=100),
+            uninformed_physics=p("uninformed_physics", False, "the Uninformed Physics baseline: "
+                                 "the container's objects are removed from the model and not "
+                                 "tracked"),
+            object_state_topic=p("object_state_topic", "/estimator/objects", "object states "
+                                 "(ObjectStateArray): the estimator's, or /ground_truth/objects"),
+            state_timeout=p("state_timeout", 0.25, "s: the joint state is stale when none "
+                            "arrived for this long (wall time); the object states are stale "
+                            "when their stamp is this far from the joint state's (sim time)",
+                            low=0.001, high=100.0),
+            weights_file=p("weights_file", "", "per-stage cost weights YAML; empty = packaged "
+                           "config/weights.yaml"),
+            catalogue_file=p("catalogue_file", "", "catalogue of the container's walls (not in "
+                             "SceneDescription); empty = packitin_sim's"),
+            joint_names=p("joint_names", list(panda.JOINT_NAMES), "the 7 arm joints in order, "
+                          "as in /joint_states and /joint_trajectory"),
+            clearance=p("thresholds.clearance", th.clearance, "m, dz of the pre-pack pose above "
+                        "the pack pose", low=0.0, high=1.0),
+            pre_pack_tolerance=p("thresholds.pre_pack_tolerance", th.pre_pack_tolerance, "m, 3D "
+                                 "distance to the pre-pack pose that ends PRE-PACK", low=1e-4,
+                                 high=1.0),
+            base_tolerance=p("thresholds.base_tolerance", th.base_tolerance, "m above the pack "
+                             "height that counts as the container base (ends INSERT)", low=1e-4,
+                             high=1.0),
+            fine_tune_tolerance=p("thresholds.fine_tune_tolerance", th.fine_tune_tolerance,
+                                  "m, 3D distance to the pack pose that ends FINE-TUNE (DONE)",
+                                  low=1e-4, high=1.0),
+            time_limit=p("time_limit", 20.0, "s of sim time for a goal whose time_limit is 0 "
+                         "(the paper's 20 s)", low=0.01, high=1e6),
+            continue_to_done=p("continue_to_done", False, "after FINE-TUNE is reached (success), "
+                               "keep optimising until DONE or the time limit instead of "
+                               "finishing and holding"),
+            log_throttle=p("log_throttle", 2.0, "s between two warnings of the same kind",
+                           low=0.0, high=3600.0),
+        )
+        names = list(self.params["joint_names"])
+        if len(names) != 7 or len(set(names)) != 7:
+            raise ValueError(f"joint_names must be 7 distinct names, got {names}")
+        self.joint_names = names
+        prm = self.params
+        self.options = MPCOptions(
+            horizon=int(prm["horizon"]), timestep=float(prm["timestep"]),
+            derivative_interval=int(prm["derivative_interval"]), threads=int(prm["threads"]),
+            uninformed_physics=bool(prm["uninformed_physics"]),
+            iterations_per_cycle=int(prm["iterations_per_cycle"]),
+            thresholds=StageThresholds(float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
+                                       float(prm["base_tolerance"]),
+                                       float(prm["fine_tune_tolerance"])))
+        self.weights_file = prm["weights_file"] or default_weights_file()
+        self.weights = load_weights(self.weights_file)  # a bad file is a start-up error
+        self.catalogue = load_catalogue(prm["catalogue_file"] or None)
+        self.informed = not self.options.uninformed_physics
+
+        self._mpc_lock = threading.Lock()    # guards self.mpc (plan, set_goal, swaps)
+        self._lock = threading.Lock()        # guards the episode bookkeeping
+        self.mpc: PackingMPC | None = None
+        self.scene_id = ""
+        self._episode: Episode | None = None
+        self._episodes: dict[int, Episode] = {}  # id(goal request) -> episode, until executed
+        self._joints, self._objects = Latest(), Latest()
+        self._joint_order: tuple[tuple, list[int]] | None = None
+        self._last_good_q: np.ndarray | None = None
+        self._last_hold = -math.inf  # time.monotonic() of the last hold during bad states
+        self._said: set[str] = set()
+        self._loggers = {}
+        self._published: deque = deque()  # wall times of published trajectories
+        self.cycles = 0
+        self.trajectories_published = 0
+        self.holds_published = 0
+        self.skipped_cycles = 0
+        self._wake = threading.Event()
+
+        inputs = MutuallyExclusiveCallbackGroup()
+        scene_group = MutuallyExclusiveCallbackGroup()
+        actions = ReentrantCallbackGroup()  # execute callbacks wait for their goal's end
+        self.pub_trajectory = self.create_publisher(JointTrajectory, "/joint_trajectory", 10)
+        self.pub_status = self.create_publisher(TaskStatus, "/mpc/status", LATCHED)
+        self.pub_diagnostics = self.create_publisher(MpcDiagnostics, "/mpc/diagnostics", 10)
+        self.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED,
+                                 callback_group=scene_group)
+        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR,
+                                 callback_group=inputs)
+        self.object_state_topic = prm["object_state_topic"] if self.informed else ""
+        if self.informed:
+            self.create_subscription(ObjectStateArray, self.object_state_topic,
+                                     self._on_objects, SENSOR, callback_group=inputs)
+        self.create_subscription(RobotStatus, "/robot_status", self._on_robot_status, SENSOR,
+                                 callback_group=inputs)
+        self.create_subscription(PumpState, "/pump/state", self._on_pump, SENSOR,
+                                 callback_group=inputs)
+        self.create_subscription(WrenchStamped, "/external_wrench", self._on_wrench, SENSOR,
+                                 callback_group=inputs)
+        self.action_server = ActionServer(
+            self, PackObject, "/pack_object", execute_callback=self._execute,
+            goal_callback=self._on_goal, cancel_callback=self._on_cancel,
+            callback_group=actions)
+
+        self._running = True
+        self._thread = threading.Thread(target=self._optimiser_loop, name="mpc_optimiser",
+                                        daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f"waiting for /scene; T={self.options.horizon}, dt={self.options.timestep:g} s, "
+            f"derivatives every {self.options.derivative_interval} steps, "
+            f"{self.options.threads} threads, objects from "
+            + (self.object_state_topic if self.informed else "nowhere (Uninformed Physics)"))
+
+    # ---- logging -------------------------------------------------------------------------------
+    def _warn(self, kind: str, text: str) -> None:
+        logger = self._loggers.get(kind)
+        if logger is None:
+            logger = self._loggers[kind] = self.get_logger().get_child(kind)
+        logger.warn(text, throttle_duration_sec=float(self.params["log_throttle"]))
+
+    def _say_once(self, kind: str, text: str) -> None:
+        if kind not in self._said:
+            self._said.add(kind)
+            self.get_logger().warn(text)
+
+    # ---- inputs --------------------------------------------------------------------------------
+    def _on_scene(self, msg: SceneDescription) -> None:
+        try:
+            scene = scene_from_description(msg, self.catalogue)
+            mpc = PackingMPC(scene, self.options, self.weights)
+        except (ValueError, KeyError) as error:
+            self.get_logger().error(f"scene {msg.scene_id!r} refused, keeping the previous "
+                                    f"model: {error}")
+            return
+        with self._mpc_lock:
+            old, self.mpc, self.scene_id = self.mpc, mpc, scene.scene_id
+        if old is not None:
+            self._finish(TaskStatus.OUTCOME_ABORTED, f"the scene changed (now {scene.scene_id})")
+            old.optimizer.close()
+        self.get_logger().info(f"scene {scene.scene_id}: model with "
+                               f"{len(mpc.world.object_names)} objects "
+                               f"{list(mpc.world.object_names)}")
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        names = tuple(msg.name)
+        cache = self._joint_order
+        if cache is None or cache[0] != names:
+            missing = sorted(set(self.joint_names) - set(names))
+            if missing:
+                self._warn("joint_names", f"joint state dropped: it lacks {missing}")
+                return
+            cache = self._joint_order = (names, [names.index(n) for n in self.joint_names])
+        order = cache[1]
+        if len(msg.position) != len(names) or len(msg.velocity) not in (0, len(names)):
+            self._warn("joint_size", f"joint state dropped: {len(names)} names, "
+                       f"{len(msg.position)} positions, {len(msg.velocity)} velocities")
+            return
+        q = np.asarray(msg.position, dtype=float)[order]
+        qd = np.asarray(msg.velocity, dtype=float)[order] if len(msg.velocity) else np.zeros(7)
+        self._joints.set(JointSample(from_time(msg.header.stamp), q, qd, time.monotonic()))
+
+    def _on_objects(self, msg: ObjectStateArray) -> None:
+        poses, velocities = {}, {}
+        for state in msg.objects:
+            poses[state.name] = from_pose(state.pose)  # ROS (x, y, z, w) -> MuJoCo (w, x, y, z)
+            a, v = state.twist.angular, state.twist.linear
+            velocities[state.name] = np.array([a.x, a.y, a.z, v.x, v.y, v.z])
+        self._objects.set(ObjectsSample(from_time(msg.header.stamp), poses, velocities))
+
+    def _on_robot_status(self, msg: RobotStatus) -> None:
+        if msg.mode == RobotStatus.MODE_FORCE_STOP:
+            with self._lock:
+                episode = self._episode
+                if episode is not None and not episode.finished and episode.force_stop is None:
+                    episode.force_stop = msg.fault or "the robot reported a force stop"
+
+    def _on_pump(self, msg: PumpState) -> None:
+        if msg.state == PumpState.STATE_DETACHED:
+            with self._lock:
+                episode = self._episode
+                if episode is not None and not episode.finished and episode.detached is None:
+                    episode.detached = msg.error or "the pump lost the object"
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        f = msg.wrench.force
+        magnitude = math.sqrt(f.x * f.x + f.y * f.y + f.z * f.z)
+        if not math.isfinite(magnitude):
+            return
+        with self._lock:
+            episode = self._episode
+            if episode is not None and not episode.finished and episode.start_time is not None:
+                episode.force_sum += magnitude
+                episode.force_count += 1
+
+    # ---- the action ----------------------------------------------------------------------------
+    def _reject(self, text: str) -> GoalResponse:
+        self.get_logger().error(f"goal rejected: {text}")
+        with self._lock:
+            episode = self._episode
+        status = self._status_message(episode, time_stamp=None)
+        status.message = f"goal rejected: {text}"
+        self.pub_status.publish(status)
+        return GoalResponse.REJECT
+
+    def _on_goal(self, goal: PackObject.Goal) -> GoalResponse:
+        frame = goal.pack_pose.header.frame_id
+        if frame not in WORLD_FRAMES:
+            return self._reject(f"pack_pose is in frame {frame!r}; give it in 'world'")
+        limit = float(goal.time_limit)
+        if not math.isfinite(limit) or limit < 0:
+            return self._reject(f"time_limit must be >= 0 s (0 = {self.params['time_limit']:g} "
+                                f"s), got {limit}")
+        mpc = self.mpc
+        if mpc is None:
+            return self._reject("no scene yet (waiting for /scene)")
+        if self._joints.get() is None:
+            return self._reject("no joint state yet on /joint_states")
+        if self.informed and self._objects.get() is None:
+            return self._reject(f"no object states yet on {self.object_state_topic}")
+        position, _ = from_pose(goal.pack_pose.pose)
+        with self._mpc_lock:
+            if self.mpc is not mpc:
+                return self._reject("the scene changed while the goal arrived: send it again")
+            try:
+                mpc.set_goal(position, list(goal.collision_objects))
+            except ValueError as error:
+                return self._reject(str(error))
+            task = mpc.task
+        episode = Episode(goal, position, goal.pack_pose.pose, list(goal.collision_objects),
+                          limit if limit > 0 else float(self.params["time_limit"]), task)
+        with self._lock:
+            previous = self._episode
+            self._episode = episode
+            self._episodes[id(goal)] = episode
+        if previous is not None and not previous.finished:
+            self._end(previous, TaskStatus.OUTCOME_ABORTED, "preempted by a new goal")
+        unknown = sorted(set(episode.collision_objects) - set(mpc.world.object_names))
+        self.get_logger().info(
+            f"goal accepted: pack at {np.round(position, 3).tolist()}, G = "
+            f"{episode.collision_objects}, limit {episode.time_limit:g} s"
+            + (f" (not in the model, ignored: {unknown})" if unknown else ""))
+        self._wake.set()
+        return GoalResponse.ACCEPT
+
+    def _on_cancel(self, goal_handle) -> CancelResponse:
+        with self._lock:
+            episode = self._episode
+            if episode is None or episode.request is not goal_handle.request \
+                    or episode.finished:
+                return CancelResponse.REJECT
+            episode.cancel_requested = True
+        self._wake.set()
+        return CancelResponse.ACCEPT
+
+    def _execute(self, goal_handle) -> PackObject.Result:
+        with self._lock:
+            episode = self._episodes.pop(id(goal_handle.request), None)
+            if episode is not None:
+                episode.goal_handle = goal_handle
+        if episode is None:  # cannot happen: every accepted goal has its episode
+            goal_handle.abort()
+            return PackObject.Result(outcome=TaskStatus.OUTCOME_ABORTED,
+                                     message="internal error: unknown goal")
+        while not episode.done.wait(0.1):
+            if not (self._running and self.context.ok()):
+                self._end(episode, TaskStatus.OUTCOME_ABORTED, "the MPC node is shutting down")
+        if episode.outcome == TaskStatus.OUTCOME_SUCCESS:
+            goal_handle.succeed()
+        elif goal_handle.is_cancel_requested:
+            goal_handle.canceled()
+        else:
+            goal_handle.abort()
+        return PackObject.Result(outcome=episode.outcome, message=episode.message,
+                                 execution_time=float(episode.execution_time),
+                                 final_distance=episode.distance(),
+                                 mean_ee_force=float(episode.mean_force()))
+
+    # ---- ending a goal -------------------------------------------------------------------------
+    def _end(self, episode: Episode, outcome: int, message: str) -> bool:
+        """Record the end of an episode (once); True when this call ended it."""
+        with self._lock:
+            if episode.finished:
+                return False
+            episode.outcome, episode.message = outcome, message
+        log = self.get_logger().info if outcome == TaskStatus.OUTCOME_SUCCESS \
+            else self.get_logger().warn
+        log(f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
+            f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m)")
+        self.pub_status.publish(self._status_message(episode, time_stamp=None))
+        episode.done.set()
+        return True
+
+    def _finish(self, outcome: int, message: str) -> None:
+        """End the active episode and hold the robot where it is."""
+        with self._lock:
+            episode = self._episode
+        if episode is not None and self._end(episode, outcome, message):
+            self._publish_hold(self._joints.get())
+
+    # ---- the optimiser thread ------------------------------------------------------------------
+    def _optimiser_loop(self) -> None:
+        while self._running and self.context.ok():
+            with self._lock:
+                episode = self._episode
+            if episode is None or episode.finished:
+                self._wake.wait(0.1)
+                self._wake.clear()
+                continue
+            try:
+                ran = self._cycle(episode)
+            except Exception as error:  # noqa: BLE001 - the thread must survive and report
+                if not (self._running and self.context.ok()):
+                    return
+                self.get_logger().error(f"MPC cycle failed: {type(error).__name__}: {error}")
+                self._finish(TaskStatus.OUTCOME_ABORTED, f"optimiser error: {error}")
+                continue
+            if not ran:
+                time.sleep(BAD_STATE_RETRY)
+
+    def _check_state(self, joints: JointSample | None, objects: ObjectsSample | None,
+                     model_objects) -> str | None:
+        """Why the state cannot be planned from, or None when it can."""
+        if joints is None:
+            return "no joint state"
+        if not (np.all(np.isfinite(joints.q)) and np.all(np.isfinite(joints.qd))
+                and math.isfinite(joints.stamp)):
+            return "the joint state contains NaN or inf"
+        age = time.monotonic() - joints.received
+        timeout = float(self.params["state_timeout"])
+        if age > timeout:
+            return f"the joint state is stale (none for {age:.2f} s)"
+        if not model_objects:
+            return None
+        if objects is None:
+            return f"no object states on {self.object_state_topic}"
+        missing = [n for n in model_objects if n not in objects.poses]
+        if missing:
+            return f"the object states lack {missing}"
+        skew = joints.stamp - objects.stamp
+        if not math.isfinite(skew) or abs(skew) > timeout:
+            return (f"the object states are stale ({skew:.3f} s from the joint state, "
+                    f"state_timeout {timeout:g} s)")
+        for name in model_objects:
+            pos, quat = objects.poses[name]
+            norm = float(np.linalg.norm(quat))
+            if not (np.all(np.isfinite(pos)) and math.isfinite(norm)
+                    and np.all(np.isfinite(objects.velocities[name]))):
+                return f"the state of {name} contains NaN or inf"
+            if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+                return f"the orientation of {name} is not a unit quaternion (|q| = {norm:.3f})"
+        return None
+
+    def _cycle(self, episode: Episode) -> bool:
+        """One MPC cycle; False when it was skipped (bad or missing state)."""
+        joints, objects = self._joints.get(), self._objects.get()
+        if episode.cancel_requested:
+            self._finish(TaskStatus.OUTCOME_ABORTED, "canceled")
+            return True
+        if episode.force_stop is not None:
+            self._finish(TaskStatus.OUTCOME_FORCE_FAILURE, episode.force_stop)
+            return True
+        if episode.detached is not None:
+            self._finish(TaskStatus.OUTCOME_OBJECT_DETACHED, episode.detached)
+            return True
+        mpc = self.mpc
+        if mpc is None or mpc.task is not episode.task:
+            return False  # being replaced (a new goal or scene ends this episode)
+        if joints is not None and math.isfinite(joints.stamp):
+            with self._lock:
+                if episode.start_time is None:
+                    episode.start_time = joints.stamp
+            episode.execution_time = max(0.0, joints.stamp - episode.start_time)
+            if episode.execution_time >= episode.time_limit:
+                reached = " after reaching FINE-TUNE" if episode.reached_fine_tune else ""
+                outcome = TaskStatus.OUTCOME_SUCCESS if episode.reached_fine_tune \
+                    else TaskStatus.OUTCOME_TIMEOUT
+                self._finish(outcome, f"time limit of {episode.time_limit:g} s reached"
+                             f"{reached} (stage {episode.stage})")
+                return True
+        model_objects = mpc.world.object_names
+        problem = self._check_state(joints, objects, model_objects)
+        if problem is not None:
+            self.skipped_cycles += 1
+            if joints is None:
+                self._say_once("no_joint_state", "no joint state on /joint_states yet: "
+                               "publishing nothing")
+            else:
+                self._warn("bad_state", f"cycle skipped ({self.skipped_cycles} so far), "
+                           f"holding the last good position: {problem}")
+                now = time.monotonic()
+                if now - self._last_hold > HOLD_PERIOD:
+                    self._last_hold = now
+                    self._publish_hold(joints, self._last_good_q)
+            return False
+        self._last_good_q = joints.q.copy()
+        self._last_hold = -math.inf
+
+        poses = {n: objects.poses[n] for n in model_objects}
+        velocities = {n: objects.velocities[n] for n in model_objects}
+        measured = MeasuredState(joints.stamp, joints.q, joints.qd, poses, velocities)
+        with self._mpc_lock:
+            if self.mpc is not mpc or mpc.task is not episode.task:
+                return True
+            plan = mpc.plan(measured)
+        self.cycles += 1
+        episode.stage, episode.held_position = plan.stage, plan.held_position
+        episode.reached_fine_tune |= plan.stage in (FINE_TUNE, DONE)
+
+        finish = None
+        if plan.stage == DONE:
+            finish = "the held object is within the fine-tune tolerance of the pack pose (DONE)"
+        elif plan.stage == FINE_TUNE and not self.params["continue_to_done"]:
+            finish = "the held object reached the container base (FINE-TUNE)"
+        if finish is None:
+            self._publish_plan(plan)
+        self._publish_cycle(episode, plan)
+        if finish is not None:
+            self._finish(TaskStatus.OUTCOME_SUCCESS, finish)
+        return True
+
+    # ---- output --------------------------------------------------------------------------------
+    def _trajectory(self, stamp: float) -> JointTrajectory:
+        msg = JointTrajectory(joint_names=list(self.joint_names))
+        set_stamp(msg.header.stamp, max(stamp, 0.0))
+        msg.header.frame_id = "world"
+        return msg
+
+    def _publish_plan(self, plan: Plan) -> None:
+        msg = self._trajectory(plan.start_time)
+        msg.points = [JointTrajectoryPoint(positions=point["positions"],
+                                           velocities=point["velocities"],
+                                           effort=point["efforts"],
+                                           time_from_start=to_duration(point["time"]))
+                      for point in plan_points(plan)]
+        self.pub_trajectory.publish(msg)
+        self.trajectories_published += 1
+        now = time.monotonic()
+        self._published.append(now)
+        while self._published and now - self._published[0] > REPLAN_WINDOW:
+            self._published.popleft()
+
+    def _publish_hold(self, joints: JointSample | None, q: np.ndarray | None = None) -> None:
+        """Hold q (default: the current joint positions) with zero velocity and effort."""
+        if q is None and joints is not None and np.all(np.isfinite(joints.q)):
+            q = joints.q
+        if q is None:
+            q = self._last_good_q
+        if q is None:
+            return
+        stamp = joints.stamp if joints is not None and math.isfinite(joints.stamp) else 0.0
+        msg = self._trajectory(stamp)
+        msg.points = [JointTrajectoryPoint(
+            positions=np.clip(q, panda.JOINT_LOWER, panda.JOINT_UPPER).tolist(),
+            velocities=[0.0] * 7, effort=[0.0] * 7, time_from_start=Duration())]
+        self.pub_trajectory.publish(msg)
+        self.holds_published += 1
+
+    def replan_rate(self) -> float:
+        """Trajectories per second of wall time over the last REPLAN_WINDOW."""
+        times = list(self._published)
+        if len(times) < 2 or time.monotonic() - times[-1] > REPLAN_WINDOW:
+            return 0.0
+        return (len(times) - 1) / max(times[-1] - times[0], 1e-9)
+
+    def _status_message(self, episode: Episode | None, time_stamp: float | None) -> TaskStatus:
+        msg = TaskStatus()
+        joints = self._joints.get()
+        stamp = time_stamp if time_stamp is not None else (joints.stamp if joints else 0.0)
+        set_stamp(msg.header.stamp, max(stamp, 0.0) if math.isfinite(stamp) else 0.0)
+        msg.header.frame_id = "world"
+        if episode is None:
+            msg.stage = TaskStatus.STAGE_IDLE
+            msg.outcome = TaskStatus.OUTCOME_RUNNING
+            return msg
+        msg.stage = STAGES[episode.stage]
+        msg.outcome = episode.outcome
+        msg.message = episode.message
+        msg.pack_pose = episode.pack_pose
+        msg.collision_objects = list(episode.collision_objects)
+        msg.distance_to_goal = episode.distance()
+        msg.execution_time = float(episode.execution_time)
+        return msg
+
+    def _publish_cycle(self, episode: Episode, plan: Plan) -> None:
+        self.pub_status.publish(self._status_message(episode, plan.start_time))
+        s = plan.stats
+        diagnostics = MpcDiagnostics(
+            cycle=self.cycles, stage=STAGES[plan.stage], iteration_time=float(s.total_time),
+            derivative_time=float(s.derivative_time), backward_pass_time=float(s.backward_time),
+            rollout_time=float(s.rollout_time), cost=float(s.cost),
+            cost_reduction=float(s.cost_reduction), step_size=float(s.step_size),
+            regularization=float(s.regularization), replan_rate=float(self.replan_rate()),
+            derivative_interval=int(self.options.derivative_interval))
+        set_stamp(diagnostics.header.stamp, max(plan.start_time, 0.0))
+        self.pub_diagnostics.publish(diagnostics)
+        if episode.goal_handle is not None:
+            episode.goal_handle.publish_feedback(PackObject.Feedback(
+                stage=STAGES[plan.stage], distance_to_goal=episode.distance(),
+                execution_time=float(episode.execution_time)))
+
+    # ---- shutdown ------------------------------------------------------------------------------
+    def destroy_node(self):
+        self._running = False
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        with self._lock:
+            episode = self._episode
+        if episode is not None and not episode.finished:
+            with self._lock:
+                episode.outcome = TaskStatus.OUTCOME_ABORTED
+                episode.message = "the MPC node is shutting down"
+            episode.done.set()
+        with self._mpc_lock:
+            if self.mpc is not None:
+                self.mpc.optimizer.close()
+        self.action_server.destroy()
+        return super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = MpcNode()
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, OSError) as error:  # bad parameters or weights file: one readable line
+        print(f"packitin mpc: {error}")
+        raise SystemExit(2) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

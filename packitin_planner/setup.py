@@ -9,6 +9,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", ["config/planner.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -16,5 +17,9 @@ setup(
     maintainer_email="maintainers@packitin.dev",
     description="Physics-informed placement planner, served as /plan_placement.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            "packitin_planner = packitin_planner.planner_node:main",
+        ],
+    },
 )

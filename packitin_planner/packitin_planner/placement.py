@@ -7,26 +7,42 @@ each with
 
     J = sum_j || W * (t(T_j settled) - t(T_j)) ||_2  +  beta * K(settled)
 
-(j over the objects already in the container; W * d is the elementwise weighted displacement;
-K = lasting penetrations, see below). The best sample's settled pose is the answer, with G, the
-objects the object to pack collides with at the sampled pose.
+(W * d is the elementwise weighted displacement; K = lasting penetrations, see below). The best
+sample's settled pose is the answer, with G, the objects the object to pack collides with at the
+sampled pose.
 
 Choices the paper leaves open, made here:
+- The sum runs over the placed objects and the object to pack. The object to pack is a free body
+  (no robot holds it in the planner's model), so without its own term the cheapest way to
+  resolve an overlap is to shoot it up out of the crate and leave the others in place: on a
+  generated scene, the best samples of four seeds all did exactly that. Its downward
+  displacement is not counted: teleported onto the floor, it sinks into its soft contact by the
+  same fraction of a millimetre wherever it lands.
+- The given poses are first settled in the planner's model for presettle_steps (objects at
+  rest afterwards): J then measures what a sample disturbs, not the model relaxing an estimate.
 - Samples: the object upright (its z along the container's z), yaw uniform, x and y uniform over
   the positions where its footprint (yaw-aware bounding box) stays within the inner walls,
-  centre at floor + height / 2. All other objects start where the state says, at rest.
+  centre at floor + height / 2. All other objects start at rest.
 - K counts pairs of bodies (object-object, object-container) whose deepest contact still
   penetrates more than `penetration_threshold` after the M steps. It is measured by contact
   sensors in the planner's model (reduce="mindist"), so it comes out of the same threaded rollout;
   the rollout runs M + 1 steps because a sensor row is computed at the state before its step, and
   row M is the configuration after M steps. Pairs, not contact points: a box resting on a box
   makes up to 8 contact points, and one bad pair must not count as eight.
+- G: the placed objects with a contact of negative distance to the object to pack at the
+  sampled pose (mj_fwdPosition on the pre-settled state), as in Algorithm 1 line 11.
 - The pose returned is the best sample's settled x, y and yaw, upright, at floor + height / 2
   (the sampled height): the MPC is asked for an upright object on the floor, and G was found at
-  that height. The raw settled pose is in the result too.
+  that height. The raw settled pose is in the result too. The random strategy returns its
+  sampled pose as it is (it is simulated only so that its cost is known).
 - No warm-start leaks between samples: every rollout starts from an explicit zero
-  qacc_warmstart, so a sample's cost does not depend on which samples ran before it on the same
-  thread (pitfall 2 of the feasibility notes). Thread count is fixed per planner (pitfall 4).
+  qacc_warmstart (pitfall 2 of the feasibility notes; mujoco.rollout also zeroes it when none is
+  given, but that is not promised). Thread count is fixed per planner (pitfall 4); with it,
+  each sample's rollout is independent of the others and of which thread ran it.
+- Physics: build_scene_spec's contact model (elliptic cones, impratio 10, condim 4; the world
+  model of the emulator and the nominal models are built the same way), no ground plane, sparse
+  constraint Jacobians (see _build_model). Pyramidal cones were only 15 % faster here and
+  ranked samples worse; capping solver iterations was 1.5-2x faster and ranked worse still.
 """
 
 from __future__ import annotations
@@ -68,6 +84,12 @@ class PlannerSettings:
     beta: float = 1000.0  # weight of K, the count of lasting penetrations
     penetration_threshold: float = 0.002  # m; shallower contacts are resting contacts
     timestep: float = 0.006  # s, the MPC's model step
+    # Steps that settle the given poses in the planner's model before sampling (0 = off): an
+    # estimated or hand-made state is never exactly at the model's rest (objects sink into
+    # their soft contacts, estimates overlap by millimetres), and J should measure what the
+    # sample disturbs, not the model relaxing the state (up to 7 mm of weighted displacement
+    # per plan on hand-built scenes, enough to let a touching sample beat a free one).
+    presettle_steps: int = 30
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.
@@ -76,10 +98,12 @@ class PlannerSettings:
 
     def __post_init__(self) -> None:
         problems = []
-        for name in ("num_samples", "settle_steps", "max_samples", "max_settle_steps"):
+        for name in ("num_samples", "settle_steps", "max_samples", "max_settle_steps",
+                     "presettle_steps"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                problems.append(f"{name} must be an integer >= 1, got {value!r}")
+            low = 0 if name == "presettle_steps" else 1
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                problems.append(f"{name} must be an integer >= {low}, got {value!r}")
         if len(self.weights) != 3 or not all(
             math.isfinite(w) and w >= 0.0 for w in self.weights
         ):
@@ -127,6 +151,7 @@ class PlacementResult:
     settled_quat: np.ndarray
     displacement_cost: float
     lasting_penetrations: int
+    initial_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # placed objects, pre-settled
     settled_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # every object, after M steps
     num_samples: int
     settle_steps: int
@@ -189,6 +214,20 @@ class PlacementPlanner:
         self._data = mujoco.MjData(m)  # for initial states and collision checks
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
+    @property
+    def settings(self) -> PlannerSettings:
+        return self._settings
+
+    @settings.setter
+    def settings(self, settings: PlannerSettings) -> None:
+        """New cost weights, sample counts and caps apply from the next plan; the timestep and
+        the thread count shape the model and the thread pool, so they cannot change."""
+        current = getattr(self, "_settings", None)
+        if current is not None and (settings.timestep, settings.threads) != (
+                current.timestep, current.threads):
+            raise ValueError("timestep and threads are fixed when the planner is built")
+        self._settings = settings
+
     # ---- model ---------------------------------------------------------------------------------
     def _build_model(self) -> mujoco.MjModel:
         # No ground plane: the container floor carries everything, and an object pushed out of
@@ -211,7 +250,12 @@ class PlacementPlanner:
                 objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
                 reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b,
                 intprm=[data_found_dist, reduce_mindist, 1])
-        return spec.compile()
+        model = spec.compile()
+        # Sparse constraint Jacobians: each contact touches at most two free bodies (12 of the
+        # dofs), and MuJoCo's automatic choice (dense below 60 dofs) was 1.5x slower here, with
+        # the same sample ranking (Spearman 0.98 against dense on generated scenes).
+        model.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+        return model
 
     def _check_fits(self) -> None:
         reach_x, reach_y = self._reach(np.array([0.0, 0.5 * np.pi]))
@@ -247,44 +291,76 @@ class PlacementPlanner:
         return positions, quats, yaws
 
     # ---- evaluation ----------------------------------------------------------------------------
-    def initial_state(self, object_poses: Mapping[str, Pose] | None) -> np.ndarray:
-        """The FULLPHYSICS state of the placed objects at the given poses, at rest; the object to
-        pack parked. Raises PlanningInputError on missing or non-finite poses."""
+    def start_state(self, object_poses: Mapping[str, Pose] | None) -> np.ndarray:
+        """The FULLPHYSICS state every sample starts from: the placed objects at the given poses
+        (default: the scene's), settled for presettle_steps and then at rest, the object to pack
+        parked. Raises PlanningInputError on missing or non-finite poses."""
         poses = self._checked_poses(object_poses)
-        d = self._data
-        mujoco.mj_resetData(self.model, d)
+        m, d = self.model, self._data
+        mujoco.mj_resetData(m, d)
         for name, adr in zip(self.placed_names, self._qpos_adr[:-1], strict=True):
             pos, quat = poses[name]
             d.qpos[adr:adr + 3] = pos
             d.qpos[adr + 3:adr + 7] = quat
         state = np.empty(self._nstate)
-        mujoco.mj_getState(self.model, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        steps = int(self.settings.presettle_steps)
+        if steps > 0:
+            settled, _ = self._rollout.rollout(m, self._thread_data, state[None], nstep=steps,
+                                               initial_warmstart=np.zeros((1, m.nv)))
+            mujoco.mj_setState(m, d, settled[0, -1], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+            d.qvel[:] = 0.0
+            d.time = 0.0
+            mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         return state
+
+    def poses_in(self, state: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """name -> (pos, quat) of the placed objects in a state vector."""
+        return {name: (state[self._state_pos[i]].copy(), state[self._state_quat[i]].copy())
+                for i, name in enumerate(self.placed_names)}
 
     def evaluate(self, object_poses: Mapping[str, Pose] | None, positions: np.ndarray,
                  quats: np.ndarray, settle_steps: int | None = None) -> Evaluation:
         """J of each teleported pose (positions (S, 3), quats (S, 4)) after settle_steps steps."""
-        steps = int(settle_steps or self.settings.settle_steps)
+        return self._evaluate(self.start_state(object_poses), positions, quats,
+                              int(settle_steps or self.settings.settle_steps))
+
+    def teleported(self, start: np.ndarray, positions: np.ndarray, quats: np.ndarray,
+                   out: np.ndarray | None = None) -> np.ndarray:
+        """Initial states (S, nstate): start with the object to pack at each pose."""
         positions, quats = np.atleast_2d(positions), np.atleast_2d(quats)
-        count = len(positions)
+        out = np.empty((len(positions), self._nstate)) if out is None else out
+        out[:] = start
+        out[:, self._state_pos[-1]] = positions
+        out[:, self._state_quat[-1]] = quats
+        return out
+
+    def _evaluate(self, start: np.ndarray, positions: np.ndarray, quats: np.ndarray,
+                  steps: int) -> Evaluation:
+        count = len(np.atleast_2d(positions))
         initial, warmstart, states, sensors = self._batch_buffers(count, steps)
-        initial[:] = self.initial_state(object_poses)
-        initial[:, self._state_pos[-1]] = positions
-        initial[:, self._state_quat[-1]] = quats
+        self.teleported(start, positions, quats, out=initial)
         # M + 1 steps: sensor row M is computed at the configuration after M steps (see module).
         self._rollout.rollout(self.model, self._thread_data, initial, nstep=steps + 1,
                               initial_warmstart=warmstart, state=states, sensordata=sensors)
         settled = states[:, steps - 1]
         settled_positions = settled[:, self._state_pos]  # (S, n_bodies, 3)
         settled_quats = settled[:, self._state_quat]
-        moved = settled_positions[:, :-1] - initial[:, self._state_pos[:-1]]
+        moved = settled_positions - initial[:, self._state_pos]  # (S, n_bodies, 3)
+        # The object to pack was teleported onto the floor and sinks into its soft contact by
+        # the same fraction of a millimetre wherever it lands: not a disturbance. Rising is.
+        moved[:, -1, 2] = np.maximum(moved[:, -1, 2], 0.0)
         weighted = moved * np.asarray(self.settings.weights)
         displacement = np.linalg.norm(weighted, axis=2).sum(axis=1)
         pairs = sensors[:, steps].reshape(count, -1, 2)  # (found, deepest distance) per pair
         penetrating = (pairs[:, :, 0] > 0) & (
             pairs[:, :, 1] < -self.settings.penetration_threshold)
         lasting = penetrating.sum(axis=1)
-        return Evaluation(costs=displacement + self.settings.beta * lasting,
+        costs = displacement + self.settings.beta * lasting
+        # A sample whose physics diverged (NaN, or MuJoCo's reset after a bad acceleration) must
+        # never be chosen; argmin would pick a NaN.
+        costs[~np.isfinite(costs)] = np.inf
+        return Evaluation(costs=costs,
                           displacement_costs=displacement, lasting_penetrations=lasting,
                           settled_positions=settled_positions.copy(),
                           settled_quats=settled_quats.copy())
@@ -292,7 +368,11 @@ class PlacementPlanner:
     def collisions_at(self, object_poses: Mapping[str, Pose] | None, pos: Sequence[float],
                       quat: Sequence[float]) -> list[str]:
         """G: the placed objects in contact (penetrating) with the object to pack at a pose."""
-        state = self.initial_state(object_poses)
+        return self._collisions(self.start_state(object_poses), pos, quat)
+
+    def _collisions(self, start: np.ndarray, pos: Sequence[float],
+                    quat: Sequence[float]) -> list[str]:
+        state = start.copy()
         state[self._state_pos[-1]] = pos
         state[self._state_quat[-1]] = quat
         m, d = self.model, self._data
@@ -340,10 +420,13 @@ class PlacementPlanner:
                             self.settings.max_settle_steps, notes)
         if strategy == STRATEGY_RANDOM:
             samples = 1  # one uninformed pose; it is still simulated so that its cost is known
-        poses = self._checked_poses(object_poses)
+        start_state = self.start_state(object_poses)
         rng = np.random.default_rng(int(seed) & 0xFFFF_FFFF_FFFF_FFFF)  # any int64 seed
         positions, quats, yaws = self.sample_poses(samples, rng)
-        evaluation = self.evaluate(poses, positions, quats, steps)
+        evaluation = self._evaluate(start_state, positions, quats, steps)
+        if not np.isfinite(evaluation.costs).any():
+            raise PlanningInputError("the physics diverged in every sample: check the state "
+                                     "(objects far inside each other?) and the timestep")
         best = int(np.argmin(evaluation.costs))  # first of equal costs: deterministic
         sampled_pos, sampled_quat = positions[best].copy(), quats[best].copy()
         settled_pos = evaluation.settled_positions[best, -1].copy()
@@ -359,15 +442,16 @@ class PlacementPlanner:
         return PlacementResult(
             strategy=strategy, object_name=self.object_name,
             pack_pos=pack_pos, pack_quat=pack_quat,
-            collision_objects=self.collisions_at(poses, sampled_pos, sampled_quat),
+            collision_objects=self._collisions(start_state, sampled_pos, sampled_quat),
             cost=float(evaluation.costs[best]), costs=evaluation.costs.copy(),
             candidate_positions=positions, candidate_yaws=yaws, best_index=best,
             sampled_pos=sampled_pos, sampled_quat=sampled_quat,
             settled_pos=settled_pos, settled_quat=settled_quat,
             displacement_cost=float(evaluation.displacement_costs[best]),
             lasting_penetrations=int(evaluation.lasting_penetrations[best]),
-            settled_poses=settled_poses, num_samples=samples, settle_steps=steps,
-            seed=int(seed), planning_time=time.perf_counter() - start, notes=notes)
+            initial_poses=self.poses_in(start_state), settled_poses=settled_poses,
+            num_samples=samples, settle_steps=steps, seed=int(seed),
+            planning_time=time.perf_counter() - start, notes=notes)
 
     def settled_scene(self, result: PlacementResult) -> Scene:
         """The scene after the chosen sample settled, the packed object included as placed."""

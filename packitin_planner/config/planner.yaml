@@ -1,0 +1,17 @@
+# Parameters of the placement planner node (packitin_planner). Every one is described by
+# `ros2 param describe /planner <name>`; these are the defaults (the paper's S, M, W and beta).
+planner:
+  ros__parameters:
+    num_samples: 300              # S, when a request says 0
+    settle_steps: 30              # M, when a request says 0
+    max_samples: 5000             # larger requests are capped (the response says so)
+    max_settle_steps: 500
+    weights: [1.0, 1.0, 10.0]     # W = (w_x, w_y, w_z) on each object's displacement in J
+    beta: 1000.0                  # weight of each lasting penetration in J
+    penetration_threshold: 0.002  # m: deeper contacts after M steps are lasting penetrations
+    threads: 2                    # rollout threads, pinned (results reproducible per count)
+    timestep: 0.006               # s, the planner's physics step (the MPC's)
+    state_source: estimator       # estimator (/estimator/objects) | ground_truth (/ground_truth/objects)
+    scene_file: ""                # a saved scene for the geometry; empty = the latched /scene topic
+    catalogue_file: ""            # container walls and packable objects; empty = packitin_sim's
+    markers: true                 # publish /plan_placement/markers (latched MarkerArray)

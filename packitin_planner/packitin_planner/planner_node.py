@@ -1,0 +1,383 @@
+"""The placement planner node: /plan_placement (packitin_msgs/srv/PlanPlacement).
+
+Plans from the latest object states (/estimator/objects, or /ground_truth/objects with
+state_source:=ground_truth) over the geometry of /scene (or of a scene file), with the ROS-free
+core in placement.py. Publishes the chosen pose, the objects of G and every sampled candidate
+coloured by its cost as a latched visualization_msgs/MarkerArray on /plan_placement/markers.
+Bad requests and missing or broken state are answered with success=false and a message saying
+what to fix; the service never raises.
+
+Run: ros2 run packitin_planner packitin_planner --ros-args --params-file <share>/config/planner.yaml
+(in the venv: `packitin_planner --ros-args ...`).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import traceback
+
+import mujoco.rollout
+import numpy as np
+import rclpy
+from geometry_msgs.msg import Point
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from packitin_msgs.msg import ObjectStateArray, SceneDescription
+from packitin_msgs.srv import PlanPlacement
+from packitin_planner.placement import (
+    STRATEGY_PHYSICS_INFORMED,
+    STRATEGY_RANDOM,
+    PlacementPlanner,
+    PlacementResult,
+    PlannerSettings,
+    PlanningInputError,
+)
+from packitin_planner.scene_msg import poses_from_states, scene_from_description
+from packitin_sim.catalogue import ObjectSpec, load_catalogue
+from packitin_sim.ros_util import declare, set_pose, to_pose
+from packitin_sim.scene import Scene
+
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+STATE_TOPICS = {"estimator": "/estimator/objects", "ground_truth": "/ground_truth/objects"}
+STRATEGY_NAMES = {PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED: STRATEGY_PHYSICS_INFORMED,
+                  PlanPlacement.Request.STRATEGY_RANDOM: STRATEGY_RANDOM}
+DEFAULT_FRAME = "world"
+# Parameters that change the planner's costs or sample counts: settable while running.
+_COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold")
+
+
+class PlannerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("planner", **kwargs)
+        p = lambda *a, **k: declare(self, *a, **k)
+        defaults = PlannerSettings()
+        self.params = dict(
+            num_samples=p("num_samples", defaults.num_samples, "S: poses sampled per plan when "
+                          "the request says 0", low=1, high=defaults.max_samples),
+            settle_steps=p("settle_steps", defaults.settle_steps, "M: physics steps each sample "
+                           "settles for when the request says 0", low=1,
+                           high=defaults.max_settle_steps),
+            max_samples=p("max_samples", defaults.max_samples, "requests for more samples are "
+                          "capped to this (and the response says so)", read_only=True, low=1,
+                          high=1_000_000),
+            max_settle_steps=p("max_settle_steps", defaults.max_settle_steps, "requests for "
+                               "more settle steps are capped to this", read_only=True, low=1,
+                               high=100_000),
+            weights=p("weights", [float(w) for w in defaults.weights], "W = (w_x, w_y, w_z): "
+                      "weights of the displacement of each object in the cost J"),
+            beta=p("beta", defaults.beta, "weight of each lasting penetration in J", low=0.0,
+                   high=1e9),
+            penetration_threshold=p("penetration_threshold", defaults.penetration_threshold,
+                                    "m: contacts deeper than this after M steps are lasting "
+                                    "penetrations", low=0.0, high=0.1),
+            threads=p("threads", defaults.threads, "rollout threads (pinned: results are "
+                      "reproducible for a given count); 0 = the service thread", read_only=True,
+                      low=0, high=256),
+            timestep=p("timestep", defaults.timestep, "s, physics step of the planner's model "
+                       "(the MPC's)", read_only=True, low=0.0005, high=0.05),
+            state_source=p("state_source", "estimator", "object poses to plan from: the "
+                           "estimator's /estimator/objects or the simulator's "
+                           "/ground_truth/objects", read_only=True,
+                           choices=tuple(STATE_TOPICS)),
+            scene_file=p("scene_file", "", "scene file (Scene.save) giving the geometry; empty "
+                         "= the latched /scene topic", read_only=True),
+            catalogue_file=p("catalogue_file", "", "object catalogue YAML: container walls and "
+                             "the objects that can be packed; empty = packitin_sim's",
+                             read_only=True),
+            markers=p("markers", True, "publish /plan_placement/markers"),
+        )
+        self.settings = self._settings_from(self.params)  # raises on bad values: start-up error
+        self.catalogue = load_catalogue(self.params["catalogue_file"] or None)
+        self._lock = threading.Lock()  # guards the scene, the state and the planners
+        self._scene: Scene | None = None
+        self._scene_error = ""
+        self._state: ObjectStateArray | None = None
+        self._state_received = 0.0
+        self._planners: dict[str, PlacementPlanner] = {}
+        self._rollout = mujoco.rollout.Rollout(nthread=int(self.params["threads"]))
+
+        planning = MutuallyExclusiveCallbackGroup()  # one plan at a time: planners are stateful
+        inputs = MutuallyExclusiveCallbackGroup()  # states keep arriving while a plan runs
+        self.state_topic = STATE_TOPICS[self.params["state_source"]]
+        self.create_subscription(ObjectStateArray, self.state_topic, self._on_state, 10,
+                                 callback_group=inputs)
+        if self.params["scene_file"]:
+            self._set_scene(Scene.load(self.params["scene_file"]))
+        else:
+            self.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED,
+                                     callback_group=inputs)
+        self.pub_markers = self.create_publisher(MarkerArray, "/plan_placement/markers", LATCHED)
+        self.create_service(PlanPlacement, "/plan_placement", self._on_plan,
+                            callback_group=planning)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f"planning from {self.state_topic} over "
+            f"{self.params['scene_file'] or '/scene'}: S={self.settings.num_samples}, "
+            f"M={self.settings.settle_steps}, W={list(self.settings.weights)}, "
+            f"beta={self.settings.beta:g}, {self.settings.threads} threads")
+
+    # ---- parameters ------------------------------------------------------------------------------
+    @staticmethod
+    def _settings_from(values: dict) -> PlannerSettings:
+        weights = [float(w) for w in values["weights"]]
+        if len(weights) != 3:
+            raise ValueError(f"weights must be 3 numbers (w_x, w_y, w_z), got {weights}")
+        return PlannerSettings(
+            num_samples=int(values["num_samples"]), settle_steps=int(values["settle_steps"]),
+            weights=tuple(weights), beta=float(values["beta"]),
+            penetration_threshold=float(values["penetration_threshold"]),
+            timestep=float(values["timestep"]), threads=int(values["threads"]),
+            max_samples=int(values["max_samples"]),
+            max_settle_steps=int(values["max_settle_steps"]))
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        values = dict(self.params)
+        for parameter in parameters:
+            if parameter.name in _COST_PARAMETERS or parameter.name == "markers":
+                values[parameter.name] = parameter.value
+        try:
+            settings = self._settings_from(values)
+        except (ValueError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        with self._lock:
+            self.params, self.settings = values, settings
+        return SetParametersResult(successful=True)
+
+    # ---- inputs ----------------------------------------------------------------------------------
+    def _on_state(self, msg: ObjectStateArray) -> None:
+        with self._lock:
+            self._state, self._state_received = msg, time.monotonic()
+
+    def _on_scene(self, msg: SceneDescription) -> None:
+        try:
+            scene = scene_from_description(msg, self.catalogue)
+        except ValueError as error:
+            with self._lock:
+                self._scene_error = f"the last /scene message was rejected: {error}"
+            self.get_logger().error(self._scene_error)
+            return
+        self._set_scene(scene)
+
+    def _set_scene(self, scene: Scene) -> None:
+        with self._lock:
+            current = self._scene
+            self._scene, self._scene_error = scene, ""
+            if current is not None and _same_geometry(current, scene):
+                return  # a republished scene: the planners' models still hold
+            # Dropped, not closed: a plan may still be running on one, and they share the
+            # node's rollout pool, which is all that closing would stop.
+            self._planners.clear()
+        self.get_logger().info(f"scene {scene.scene_id}: {len(scene.placed_objects)} objects, "
+                               f"object to pack {scene.object_to_pack}")
+
+    # ---- the service -----------------------------------------------------------------------------
+    def _on_plan(self, request: PlanPlacement.Request, response: PlanPlacement.Response):
+        start = time.perf_counter()
+        try:
+            result, planner, frame_id = self._plan(request)
+        except PlanningInputError as error:
+            response.success, response.message = False, str(error)
+            self.get_logger().warn(f"plan refused: {error}")
+            return response
+        except Exception as error:  # noqa: BLE001 - the service must answer, whatever broke
+            response.success = False
+            response.message = f"internal planner error ({type(error).__name__}: {error})"
+            self.get_logger().error(f"{response.message}\n{traceback.format_exc()}")
+            return response
+        response.success = True
+        response.pack_pose.header.frame_id = frame_id
+        response.pack_pose.header.stamp = self.get_clock().now().to_msg()
+        response.pack_pose.pose = to_pose(result.pack_pos, result.pack_quat)
+        response.collision_objects = list(result.collision_objects)
+        response.cost = float(result.cost)
+        response.samples_evaluated = result.samples_evaluated
+        response.planning_time = time.perf_counter() - start
+        response.message = _summary(result)
+        self.get_logger().info(f"{response.message} in {response.planning_time * 1e3:.0f} ms")
+        if self.params["markers"]:
+            try:
+                self.pub_markers.publish(self._markers(result, planner,
+                                                       response.pack_pose.header))
+            except Exception as error:  # noqa: BLE001 - a plan without markers is still a plan
+                self.get_logger().error(f"markers not published: {error}")
+        return response
+
+    def _plan(self, request: PlanPlacement.Request):
+        """(result, the planner that made it, frame id); PlanningInputError on bad input."""
+        strategy = STRATEGY_NAMES.get(request.strategy)
+        if strategy is None:
+            raise PlanningInputError(
+                f"unknown strategy {request.strategy}; use "
+                f"{PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED} (physics informed) or "
+                f"{PlanPlacement.Request.STRATEGY_RANDOM} (random, the Uninformed Pose baseline)")
+        with self._lock:
+            scene, scene_error, state = self._scene, self._scene_error, self._state
+            settings, received = self.settings, self._state_received
+        if scene is None:
+            raise PlanningInputError(scene_error or (
+                "no scene received on /scene yet: start the hardware node (it publishes the "
+                "scene latched) or set the scene_file parameter"))
+        if state is None:
+            other = next(source for source in STATE_TOPICS
+                         if source != self.params["state_source"])
+            raise PlanningInputError(
+                f"no object states received on {self.state_topic} yet: start its publisher, "
+                f"or run this node with state_source:={other} ({STATE_TOPICS[other]})")
+        planner = self._planner_for(scene, request.object_name or scene.object_to_pack)
+        planner.settings = settings
+        result = planner.plan(
+            poses_from_states(state),
+            num_samples=int(request.num_samples) or None,  # 0 = the node's default
+            settle_steps=int(request.settle_steps) or None, seed=int(request.seed),
+            strategy=strategy)
+        age = time.monotonic() - received
+        if age > 1.0:
+            result.notes.append(f"planned from a state received {age:.1f} s ago")
+        return result, planner, state.header.frame_id or DEFAULT_FRAME
+
+    def _planner_for(self, scene: Scene, object_name: str) -> PlacementPlanner:
+        """The planner of scene and object, built (model compile, a few ms) on first use."""
+        with self._lock:
+            planner = self._planners.get(object_name) if self._scene is scene else None
+        if planner is not None:
+            return planner
+        spec = self._object_spec(scene, object_name)
+        planner = PlacementPlanner(scene, self.settings, object_to_pack=spec,
+                                   rollout=self._rollout)
+        with self._lock:
+            if self._scene is scene:  # not replaced meanwhile: keep it for the next call
+                self._planners[object_name] = planner
+        return planner
+
+    def _object_spec(self, scene: Scene, name: str) -> ObjectSpec:
+        if name == scene.object_to_pack:
+            return scene.object_to_pack_spec
+        if name in scene.object_names:
+            raise PlanningInputError(f"{name!r} is already in the container; the object to "
+                                     f"pack is {scene.object_to_pack!r}")
+        if name in self.catalogue.names:
+            return self.catalogue.get(name)
+        packable = [scene.object_to_pack] + [n for n in self.catalogue.names
+                                             if n not in scene.object_names
+                                             and n != scene.object_to_pack]
+        raise PlanningInputError(f"unknown object {name!r}: leave object_name empty for the "
+                                 f"scene's {scene.object_to_pack!r}, or use one of {packable}")
+
+    # ---- markers ---------------------------------------------------------------------------------
+    def _markers(self, result: PlacementResult, planner: PlacementPlanner,
+                 header) -> MarkerArray:
+        markers = [Marker(action=Marker.DELETEALL)]
+        markers[0].header = header
+        base = dict(header=header, action=Marker.ADD, frame_locked=False)
+
+        # The sampled candidates on the floor, green (cheapest) to red (dearest). The log scale
+        # keeps the differences between good samples visible next to beta-sized penalties.
+        candidates = Marker(ns="candidates", id=0, type=Marker.SPHERE_LIST, **base)
+        candidates.pose.orientation.w = 1.0
+        candidates.scale.x = candidates.scale.y = candidates.scale.z = 0.006
+        floor_lift = 0.5 * planner.object_spec.height - 0.003  # dots just above the floor
+        log_costs = np.log10(result.costs + 1e-4)
+        span = max(float(log_costs.max() - log_costs.min()), 1e-9)
+        for position, log_cost in zip(result.candidate_positions, log_costs, strict=True):
+            level = float((log_cost - log_costs.min()) / span)
+            candidates.points.append(Point(x=float(position[0]), y=float(position[1]),
+                                           z=float(position[2] - floor_lift)))
+            candidates.colors.append(ColorRGBA(r=level, g=1.0 - level, b=0.0, a=0.9))
+        markers.append(candidates)
+
+        chosen = Marker(ns="pack_pose", id=0, **base)
+        set_pose(chosen.pose, result.pack_pos, result.pack_quat)
+        _shape(chosen, planner.object_spec)
+        chosen.color = ColorRGBA(r=0.1, g=0.9, b=0.2, a=0.6)
+        markers.append(chosen)
+
+        label = Marker(ns="label", id=0, type=Marker.TEXT_VIEW_FACING, **base)
+        label.pose.position.x, label.pose.position.y = (float(v) for v in result.pack_pos[:2])
+        label.pose.position.z = float(result.pack_pos[2]) + 0.12
+        label.pose.orientation.w = 1.0
+        label.scale.z = 0.02
+        label.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+        label.text = (f"{result.object_name}: J={result.cost:.3g}, "
+                      f"G=[{', '.join(result.collision_objects)}]")
+        markers.append(label)
+
+        # The objects of G where the plan saw them (before settling), in orange.
+        for index, name in enumerate(result.collision_objects):
+            hit = Marker(ns="collision_objects", id=index, **base)
+            set_pose(hit.pose, *result.initial_poses[name])
+            _shape(hit, planner.scene.spec(name), grow=0.004)
+            hit.color = ColorRGBA(r=1.0, g=0.55, b=0.0, a=0.45)
+            markers.append(hit)
+        return MarkerArray(markers=markers)
+
+    def destroy_node(self):
+        with self._lock:
+            for planner in self._planners.values():
+                planner.close()
+            self._planners.clear()
+        if self._rollout is not None:
+            self._rollout.close()
+            self._rollout = None
+        return super().destroy_node()
+
+
+def _shape(marker: Marker, spec: ObjectSpec, grow: float = 0.0) -> None:
+    """Marker type and scale of an object (its full extents)."""
+    if spec.shape == "box":
+        marker.type = Marker.CUBE
+        marker.scale.x, marker.scale.y, marker.scale.z = (float(s) + grow for s in spec.size)
+    else:
+        marker.type = Marker.CYLINDER
+        marker.scale.x = marker.scale.y = 2.0 * spec.radius + grow
+        marker.scale.z = spec.height + grow
+
+
+def _same_geometry(a: Scene, b: Scene) -> bool:
+    """Whether two scenes give the same planner model (poses come with each request)."""
+    return (a.container == b.container and a.object_specs == b.object_specs
+            and a.object_names == b.object_names and a.object_to_pack == b.object_to_pack)
+
+
+def _summary(result: PlacementResult) -> str:
+    yaw = math.degrees(float(result.candidate_yaws[result.best_index]))
+    how = ("a random pose" if result.strategy == STRATEGY_RANDOM
+           else f"best of {result.samples_evaluated} samples")
+    head = (f"{result.strategy}: {result.object_name} at ({result.pack_pos[0]:.3f}, "
+            f"{result.pack_pos[1]:.3f}, {result.pack_pos[2]:.3f}) sampled yaw {yaw:.0f} deg, "
+            f"{how} x {result.settle_steps} steps, "
+            f"J={result.cost:.4g} (displacement {result.displacement_cost:.4g}, "
+            f"{result.lasting_penetrations} lasting penetrations), "
+            f"G={list(result.collision_objects)}")
+    return head + "".join(f"; {note}" for note in result.notes)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PlannerNode()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as error:  # bad parameters, catalogue or scene file: one readable line
+        print(f"packitin planner: {error}")
+        raise SystemExit(2) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,238 @@
+"""The ROS-free placement planner (Algorithm 1) on hand-built scenes."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from packitin_planner.placement import (
+    STRATEGY_RANDOM,
+    PlacementPlanner,
+    PlannerSettings,
+    PlanningInputError,
+)
+from packitin_sim.catalogue import load_catalogue
+from packitin_sim.scene import (
+    PlacedObject,
+    Scene,
+    containment_violations,
+    has_collision_free_placement,
+)
+
+CATALOGUE = load_catalogue()
+CONTAINER = CATALOGUE.container  # inner floor x in [-0.115, 0.115], y in [-0.135, 0.135]
+
+# Around the walls, 2 mm apart; the middle-left region (x -0.113..0.028, y -0.068..0.058) is
+# free and larger than the passata carton (63 x 90 mm) at any yaw.
+AROUND_THE_WALLS = [
+    ("tea_box", (-0.0505, 0.0955)),
+    ("biscuit_box", (-0.033, -0.1005)),
+    ("tomato_can", (0.0765, 0.0965)),
+    ("soup_can", (0.080, -0.100)),
+    ("tuna_can", (0.0705, 0.0)),
+]
+# A can in the middle of that region leaves strips of at most 36 mm: no free placement.
+CAN_IN_THE_GAP = ("sweetcorn_can", (-0.04, -0.005))
+FREE_REGION = ((-0.113, 0.028), (-0.068, 0.058))  # container frame, x and y
+
+
+def hand_built_scene(objects, scene_id: str) -> Scene:
+    """The catalogue's container and object to pack, with objects upright at (x, y) in the
+    container frame, resting on the floor."""
+    specs = {CATALOGUE.object_to_pack.name: CATALOGUE.object_to_pack}
+    placed = []
+    for name, (x, y) in objects:
+        spec = CATALOGUE.get(name)
+        specs[name] = spec
+        world = CONTAINER.container_to_world(np.array([x, y, 0.5 * spec.height]))
+        placed.append(PlacedObject(name, tuple(world), CONTAINER.quat))
+    return Scene(scene_id=scene_id, seed=None, container=CONTAINER, object_specs=specs,
+                 object_to_pack=CATALOGUE.object_to_pack.name, placed_objects=placed)
+
+
+@pytest.fixture(scope="module")
+def gap_planner():
+    scene = hand_built_scene(AROUND_THE_WALLS, "one_free_gap")
+    assert has_collision_free_placement(scene)  # the premise
+    with PlacementPlanner(scene) as planner:
+        yield planner
+
+
+@pytest.fixture(scope="module")
+def full_planner():
+    scene = hand_built_scene([*AROUND_THE_WALLS, CAN_IN_THE_GAP], "no_free_gap")
+    assert not has_collision_free_placement(scene)  # certified: no placement anywhere
+    with PlacementPlanner(scene) as planner:
+        yield planner
+
+
+@pytest.fixture(scope="module")
+def full_plan(full_planner):
+    return full_planner.plan(seed=0)
+
+
+def container_frame(position) -> np.ndarray:
+    return CONTAINER.world_to_container(np.asarray(position))
+
+
+def yaw_and_tilt(quat) -> tuple[float, float]:
+    """Yaw about the container's z and the angle between the object's z and the container's."""
+    rotation = np.zeros(9)
+    mujoco.mju_quat2Mat(rotation, np.asarray(quat, dtype=float))
+    local = CONTAINER.rotation.T @ rotation.reshape(3, 3)
+    return math.atan2(local[1, 0], local[0, 0]), math.acos(np.clip(local[2, 2], -1.0, 1.0))
+
+
+def test_with_one_free_gap_the_planner_picks_it_and_g_is_empty(gap_planner):
+    result = gap_planner.plan(seed=0)
+    assert result.collision_objects == []
+    assert result.lasting_penetrations == 0
+    assert result.cost < 1e-3  # nothing was pushed
+    x, y, z = container_frame(result.pack_pos)
+    (x_low, x_high), (y_low, y_high) = FREE_REGION
+    assert x_low < x < x_high and y_low < y < y_high
+    # The returned pose itself is free too, and upright on the floor.
+    assert gap_planner.collisions_at(None, result.pack_pos, result.pack_quat) == []
+    assert z == pytest.approx(0.5 * gap_planner.object_spec.height, abs=1e-9)
+    assert yaw_and_tilt(result.pack_quat)[1] < 1e-6
+
+
+def test_without_a_free_gap_the_pose_pushes_objects_and_everything_stays_inside(
+        full_planner, full_plan):
+    assert full_plan.collision_objects  # G is not empty: the object must push to get there
+    assert set(full_plan.collision_objects) <= set(full_planner.placed_names)
+    assert full_plan.lasting_penetrations == 0
+    settled = full_planner.settled_scene(full_plan)
+    assert containment_violations(settled) == []
+    for name, (pos, _) in full_plan.settled_poses.items():  # the paper's t_z < h_max, explicitly
+        assert container_frame(pos)[2] < CONTAINER.h_max, name
+    assert full_plan.samples_evaluated == 300 and full_plan.settle_steps == 30
+    assert full_plan.cost == pytest.approx(float(full_plan.costs.min()))
+    assert full_plan.costs[full_plan.best_index] == full_plan.cost
+
+
+def test_the_pose_returned_is_the_settled_one_made_upright(full_planner, full_plan):
+    settled_yaw, _ = yaw_and_tilt(full_plan.settled_quat)
+    yaw, tilt = yaw_and_tilt(full_plan.pack_quat)
+    assert tilt < 1e-6
+    assert math.cos(yaw - settled_yaw) == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(full_plan.pack_pos[:2], full_plan.settled_pos[:2], atol=1e-12)
+    assert container_frame(full_plan.pack_pos)[2] == pytest.approx(
+        0.5 * full_planner.object_spec.height, abs=1e-9)
+
+
+def test_the_chosen_cost_is_lower_than_the_median_random_pose(full_planner, full_plan):
+    random_costs = []
+    for seed in range(15):
+        random = full_planner.plan(seed=seed, strategy=STRATEGY_RANDOM)
+        assert random.samples_evaluated == 1
+        # The random baseline still reports the objects it collides with at its pose.
+        assert random.collision_objects == full_planner.collisions_at(
+            None, random.pack_pos, random.pack_quat)
+        np.testing.assert_array_equal(random.pack_pos, random.sampled_pos)
+        x, y, _ = container_frame(random.pack_pos)
+        assert abs(x) < 0.5 * CONTAINER.width and abs(y) < 0.5 * CONTAINER.length
+        random_costs.append(random.cost)
+    assert full_plan.cost < np.median(random_costs)
+    assert full_plan.cost < np.median(full_plan.costs)
+
+
+def test_the_same_seed_gives_the_same_answer(full_planner, full_plan):
+    again = full_planner.plan(seed=0)
+    with PlacementPlanner(full_planner.scene) as fresh:
+        fresh_answer = fresh.plan(seed=0)
+    for other in (again, fresh_answer):
+        np.testing.assert_array_equal(other.costs, full_plan.costs)
+        np.testing.assert_array_equal(other.pack_pos, full_plan.pack_pos)
+        np.testing.assert_array_equal(other.pack_quat, full_plan.pack_quat)
+        assert other.collision_objects == full_plan.collision_objects
+    different = full_planner.plan(seed=1, num_samples=20)
+    assert not np.array_equal(different.candidate_positions, full_plan.candidate_positions[:20])
+
+
+def test_no_warm_start_leaks_between_samples(full_planner):
+    positions, quats, _ = full_planner.sample_poses(6, np.random.default_rng(7))
+    forward = full_planner.evaluate(None, positions, quats).costs
+    backward = full_planner.evaluate(None, positions[::-1], quats[::-1]).costs[::-1]
+    alone = full_planner.evaluate(None, positions[-1:], quats[-1:]).costs
+    np.testing.assert_array_equal(forward, backward)
+    assert alone[0] == forward[-1]
+
+
+def test_a_penetration_that_physics_has_not_resolved_costs_beta(full_planner):
+    # The carton teleported onto the middle of the tea box: after one step they still overlap.
+    x, y, _ = container_frame(full_planner.scene.placed("tea_box").pos)
+    height = full_planner.object_spec.height
+    position = CONTAINER.container_to_world(np.array([x, y, 0.5 * height]))
+    one_step = full_planner.evaluate(None, position, np.array(CONTAINER.quat), settle_steps=1)
+    assert one_step.lasting_penetrations[0] >= 1
+    assert one_step.costs[0] >= full_planner.settings.beta
+
+
+def test_another_catalogue_object_can_be_packed():
+    scene = hand_built_scene(AROUND_THE_WALLS, "pack_a_can")
+    with PlacementPlanner(scene, object_to_pack=CATALOGUE.get("sweetcorn_can")) as planner:
+        result = planner.plan(seed=0, num_samples=60)
+    assert result.object_name == "sweetcorn_can"
+    assert result.collision_objects == [] and result.cost < 1e-3
+    with pytest.raises(PlanningInputError, match="already in the container"):
+        PlacementPlanner(scene, object_to_pack=CATALOGUE.get("tea_box"))
+
+
+def test_absurd_counts_are_capped_and_the_result_says_so(full_planner):
+    small = PlannerSettings(max_samples=8, max_settle_steps=5)
+    with PlacementPlanner(full_planner.scene, small) as planner:
+        result = planner.plan(num_samples=10**9, settle_steps=10**6)
+    assert (result.samples_evaluated, result.settle_steps) == (8, 5)
+    assert "num_samples 1000000000 capped to 8" in result.notes
+    assert "settle_steps 1000000 capped to 5" in result.notes
+
+
+def good_poses(planner):
+    return {p.name: (p.pos, p.quat) for p in planner.scene.placed_objects}
+
+
+@pytest.mark.parametrize("change, expected", [
+    (dict(num_samples=-5), "num_samples must be at least 1"),
+    (dict(num_samples=0), "num_samples must be at least 1"),
+    (dict(settle_steps=-1), "settle_steps must be at least 1"),
+    (dict(num_samples=2.5), "num_samples must be an integer"),
+    (dict(strategy="greedy"), "unknown strategy 'greedy'"),
+    (dict(poses={"tea_box": ((math.nan, 0.0, 0.1), (1, 0, 0, 0))}), "tea_box is not finite"),
+    (dict(poses={"soup_can": ((0.5, 0.0, 0.1), (0, 0, 0, 0))}), "zero quaternion"),
+    (dict(poses={"tuna_can": None}), "the state has no pose for ['tuna_can']"),
+])
+def test_bad_input_is_refused_with_a_message_that_says_what_is_wrong(full_planner, change,
+                                                                     expected):
+    poses = good_poses(full_planner)
+    for name, pose in change.pop("poses", {}).items():
+        if pose is None:
+            del poses[name]
+        else:
+            poses[name] = pose
+    with pytest.raises(PlanningInputError) as raised:
+        full_planner.plan(poses, **change)
+    assert expected in str(raised.value)
+    # And the planner still answers a good request.
+    assert full_planner.plan(good_poses(full_planner), num_samples=4).samples_evaluated == 4
+
+
+def test_poses_of_other_objects_in_the_state_are_ignored(full_planner):
+    poses = good_poses(full_planner)
+    poses["passata"] = ((math.nan,) * 3, (1.0, 0.0, 0.0, 0.0))  # held by the robot, say
+    poses["a_stranger"] = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+    assert full_planner.plan(poses, num_samples=4).samples_evaluated == 4
+
+
+@pytest.mark.parametrize("settings, expected", [
+    (dict(num_samples=0), "num_samples must be an integer >= 1"),
+    (dict(weights=(1.0, 1.0)), "weights must be 3 finite numbers"),
+    (dict(beta=-1.0), "beta must be finite and >= 0"),
+    (dict(timestep=0.0), "timestep must be in"),
+])
+def test_bad_settings_fail_at_construction(settings, expected):
+    with pytest.raises(ValueError, match=expected):
+        PlannerSettings(**settings)

@@ -1,0 +1,57 @@
+"""Scenes and states from messages: the inverse of packitin_sim.ros_util's conversions."""
+
+import math
+
+import pytest
+
+from packitin_msgs.msg import ObjectDescription, ObjectState, ObjectStateArray
+from packitin_planner.scene_msg import poses_from_states, scene_from_description
+from packitin_sim.catalogue import load_catalogue
+from packitin_sim.ros_util import scene_description, set_pose
+from packitin_sim.scene import generate_scene
+
+
+def test_a_scene_survives_the_round_trip_through_its_message():
+    catalogue = load_catalogue()
+    scene = generate_scene(1, catalogue)
+    back = scene_from_description(scene_description(scene), catalogue)
+    assert back.container == scene.container  # walls, friction, colour from the catalogue
+    assert back.object_specs == scene.object_specs
+    assert back.object_to_pack == scene.object_to_pack
+    assert back.placed_objects == scene.placed_objects
+    assert (back.scene_id, back.seed) == (scene.scene_id, scene.seed)
+
+
+def test_a_malformed_scene_message_is_refused_with_the_reason():
+    catalogue = load_catalogue()
+    msg = scene_description(generate_scene(1, catalogue))
+    msg.objects[0].mass = -1.0
+    with pytest.raises(ValueError, match="mass must be a positive finite number"):
+        scene_from_description(msg, catalogue)
+    msg = scene_description(generate_scene(1, catalogue))
+    msg.objects[1].shape = 7
+    with pytest.raises(ValueError, match="unknown shape 7"):
+        scene_from_description(msg, catalogue)
+    msg = scene_description(generate_scene(1, catalogue))
+    msg.container_pose.orientation.w = math.nan
+    with pytest.raises(ValueError, match="container pose"):
+        scene_from_description(msg, catalogue)
+
+
+def test_cylinders_keep_radius_and_height():
+    description = ObjectDescription(name="tomato_can", shape=ObjectDescription.SHAPE_CYLINDER,
+                                    size=[0.0365, 0.0365, 0.11], mass=0.45, friction=0.3)
+    msg = scene_description(generate_scene(1))
+    msg.object_to_pack = description
+    msg.objects = [o for o in msg.objects if o.name != "tomato_can"]
+    scene = scene_from_description(msg, load_catalogue())
+    assert scene.object_to_pack_spec.size == (0.0365, 0.11)
+
+
+def test_poses_from_states():
+    msg = ObjectStateArray(objects=[ObjectState(name="a"), ObjectState(name="b")])
+    set_pose(msg.objects[1].pose, (1.0, 2.0, 3.0), (0.0, 1.0, 0.0, 0.0))
+    poses = poses_from_states(msg)
+    assert list(poses) == ["a", "b"]
+    assert poses["b"][0].tolist() == [1.0, 2.0, 3.0]
+    assert poses["b"][1].tolist() == [0.0, 1.0, 0.0, 0.0]

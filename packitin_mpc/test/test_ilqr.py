@@ -77,3 +77,25 @@ def test_a_goal_outside_the_container_is_refused():
         mpc.set_goal(np.array([0.9, 0.0, 0.06]), [])
     with pytest.raises(ValueError, match="finite"):
         mpc.set_goal(np.array([np.nan, 0.0, 0.06]), [])
+
+
+@pytest.mark.parametrize("held_mode", ["rigid", "suction"])
+def test_closed_loop_reaches_the_base_through_contact_with_a_can_in_the_way(held_mode):
+    """The pack pose overlaps a tomato tin (the list G): the MPC must get the carton past it,
+    by contact, down to the container base (stage FINE_TUNE) within the paper's 20 s."""
+    can = load_catalogue().get("tomato_can")
+    scene = upright_scene([(can, (0.52, -0.03))])
+    world = World(scene, WorldOptions(held_mode=held_mode))
+    emulator = Emulator(world)
+    mpc = PackingMPC(scene, MPCOptions())
+    pack = np.array([0.55, 0.0, 0.01 + 0.105 / 2])
+    mpc.set_goal(pack, ["tomato_can"])
+    peak_force = []
+    loop = ClosedLoop(emulator, mpc)
+    result = loop.run(time_limit=20.0, stop_at_fine_tune=True,
+                      on_cycle=lambda plan, e: peak_force.append(
+                          float(np.linalg.norm(e.external_force))))
+    assert result.outcome == "success", result
+    assert max(peak_force) > 1.0  # it touched the can on the way down
+    assert result.final_distance < 0.05
+    assert mpc.task.inside(mpc.held_position(mpc.full_state(loop.measure())))

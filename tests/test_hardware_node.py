@@ -219,9 +219,15 @@ def test_the_console_script_runs_with_the_yaml_parameters(process_graph):
     probe.wait("/joint_states")
 
 
-def test_a_bad_parameter_stops_the_node_with_one_readable_line():
-    result = subprocess.run([HARDWARE_EXE, "--ros-args", "-p", "held_mode:=glue"],
+@pytest.mark.parametrize("parameter, says", [
+    ("held_mode:=glue", "held_mode='glue' must be one of ['suction', 'rigid']"),
+    ("timestep:=5.0", "Parameter timestep out of range"),
+    ("scene_file:=/nonexistent/scene.yaml", "No such file or directory"),
+])
+def test_a_bad_parameter_stops_the_node_with_one_readable_line(parameter, says):
+    result = subprocess.run([HARDWARE_EXE, "--ros-args", "-p", parameter],
                             capture_output=True, text=True, timeout=60,
                             env=ros_isolation.isolated_ros_env())
     assert result.returncode == 2
-    assert "held_mode='glue' must be one of ['suction', 'rigid']" in result.stdout
+    assert says in result.stdout
+    assert "Traceback" not in result.stdout + result.stderr

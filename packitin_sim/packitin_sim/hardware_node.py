@@ -21,6 +21,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -520,7 +521,8 @@ def main(args=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, OSError) as error:  # bad parameters or scene file: one readable line
+    except (ValueError, OSError, ParameterException) as error:
+        # bad parameters or scene file: one readable line
         print(f"packitin hardware: {error}")
         raise SystemExit(2) from None
     finally:

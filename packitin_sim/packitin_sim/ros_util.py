@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose
@@ -36,8 +34,8 @@ def declare(node: Node, name: str, default, description: str, *, read_only: bool
 
 
 def to_time(seconds: float) -> Time:
-    sec = math.floor(seconds)
-    return Time(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+    nanoseconds = int(round(seconds * 1e9))
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
 
 
 def from_time(stamp) -> float:
@@ -46,8 +44,8 @@ def from_time(stamp) -> float:
 
 def set_stamp(stamp: Time, seconds: float) -> None:
     """Write seconds into an existing Time (cheaper than building one)."""
-    sec = math.floor(seconds)
-    stamp.sec, stamp.nanosec = int(sec), int((seconds - sec) * 1e9) % 1_000_000_000
+    nanoseconds = int(round(seconds * 1e9))  # round as to_time does: 1.325 s stays 1.325 s
+    stamp.sec, stamp.nanosec = nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000
 
 
 def set_xyz(vector, values) -> None:

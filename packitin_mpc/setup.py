@@ -9,6 +9,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", ["config/weights.yaml", "config/mpc.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -19,5 +20,9 @@ setup(
         "PRE-PACK, INSERT and FINE-TUNE stages."
     ),
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            "packitin_mpc = packitin_mpc.mpc_node:main",
+        ],
+    },
 )

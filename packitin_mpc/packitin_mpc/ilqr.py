@@ -29,7 +29,7 @@ from packitin_sim import panda
 from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 
 FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
-ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03)
+ALPHAS = (1.0, 0.4, 0.12, 0.03)
 
 
 @dataclass
@@ -276,13 +276,12 @@ class ILQR:
                 Q_uu = l_uu[t] + Bt.T @ V_xx @ Bt
                 Q_uu_reg = Q_uu + self.regularization * np.eye(nu)
                 try:
-                    L = np.linalg.cholesky(Q_uu_reg)
+                    np.linalg.cholesky(Q_uu_reg)  # positive definite, or more regularisation
                 except np.linalg.LinAlgError:
                     ok = False
                     break
-                solve = lambda rhs, L=L: np.linalg.solve(L.T, np.linalg.solve(L, rhs))
-                k[t] = -solve(Q_u)
-                K[t] = -solve(Q_ux)
+                gains = -np.linalg.solve(Q_uu_reg, np.column_stack([Q_u, Q_ux]))
+                k[t], K[t] = gains[:, 0], gains[:, 1:]
                 V_x = Q_x + K[t].T @ Q_uu @ k[t] + K[t].T @ Q_u + Q_ux.T @ k[t]
                 V_xx = Q_xx + K[t].T @ Q_uu @ K[t] + K[t].T @ Q_ux + Q_ux.T @ K[t]
                 V_xx = 0.5 * (V_xx + V_xx.T)

@@ -2,17 +2,25 @@
 
 The model is built from the latched /scene (and rebuilt on every new scene). A PackObject goal
 sets the task; an optimiser thread then runs MPC cycles back to back, each from the latest
-joint state and object states (kept in thread-safe holders by the subscriptions: the thread
-never waits on a ROS callback): one iLQR iteration, the plan published on /joint_trajectory
+joint state and object states: one iLQR iteration, the plan published on /joint_trajectory
 stamped with the state's time (sim time), TaskStatus on /mpc/status, MpcDiagnostics on
 /mpc/diagnostics and the action's feedback.
+
+The optimiser thread never waits on ROS callbacks. The two high-rate streams (/joint_states at
+0.5-1 kHz, the object states) are not delivered by callbacks at all: their subscriptions (depth
+1) belong to a reader node that no executor spins, and the optimiser thread takes the newest
+sample of each at the start of a cycle into thread-safe holders (also every 50 ms while idle,
+for goal checks). Executing a 500 Hz callback stream in the same process measured 2-3x slower
+iterations (GIL and executor overhead); polling costs 0.15 ms a cycle. The low-rate inputs
+(/scene, /robot_status, /pump/state) and the action are ordinary callbacks.
 
 A goal ends with SUCCESS when the task reaches FINE-TUNE (the paper's success; with
 continue_to_done the node keeps going until DONE or the time limit), TIMEOUT after its time
 limit of sim time, FORCE_FAILURE when /robot_status reports a force stop, OBJECT_DETACHED when
 /pump/state reports the object lost, ABORTED on cancel, preemption by a new goal, a new scene or
 an optimiser error. After the end the node publishes one hold trajectory (the current joint
-positions, zero velocity and effort).
+positions, zero velocity and effort). The result's mean_ee_force averages the external_force
+of /robot_status (50 Hz from the hardware) over the goal.
 
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is
@@ -34,9 +42,10 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
-from geometry_msgs.msg import Pose, WrenchStamped
+from geometry_msgs.msg import Pose
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -66,6 +75,8 @@ LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
 # Sensor streams: best effort matches reliable and best-effort publishers alike.
 SENSOR = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                     reliability=ReliabilityPolicy.BEST_EFFORT)
+NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                    reliability=ReliabilityPolicy.BEST_EFFORT)  # polled streams
 WORLD_FRAMES = ("", "world")
 STAGES = {PRE_PACK: TaskStatus.STAGE_PRE_PACK, INSERT: TaskStatus.STAGE_INSERT,
           FINE_TUNE: TaskStatus.STAGE_FINE_TUNE, DONE: TaskStatus.STAGE_DONE}
@@ -74,6 +85,7 @@ OUTCOME_NAMES = {TaskStatus.OUTCOME_RUNNING: "running", TaskStatus.OUTCOME_SUCCE
                  TaskStatus.OUTCOME_FORCE_FAILURE: "force failure",
                  TaskStatus.OUTCOME_OBJECT_DETACHED: "object detached",
                  TaskStatus.OUTCOME_ABORTED: "aborted"}
+IDLE_POLL = 0.05             # s of wall time between input polls while no goal runs
 QUATERNION_TOLERANCE = 0.05  # | |q| - 1 | beyond which an object orientation is not a rotation
 REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is averaged
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
@@ -86,7 +98,7 @@ class JointSample:
     stamp: float          # s (sim time)
     q: np.ndarray
     qd: np.ndarray
-    received: float       # time.monotonic() at arrival
+    received: float       # s, time.time() at arrival
 
 
 @dataclass(frozen=True)
@@ -252,23 +264,24 @@ class MpcNode(Node):
 
         inputs = MutuallyExclusiveCallbackGroup()
         scene_group = MutuallyExclusiveCallbackGroup()
+        # Polled by the optimiser thread, never spun (see the module docstring).
+        self._reader = rclpy.create_node("mpc_state_reader", context=self.context,
+                                         start_parameter_services=False)
+        self._joint_sub = self._reader.create_subscription(
+            JointState, "/joint_states", lambda msg: None, NEWEST)
+        self.object_state_topic = prm["object_state_topic"] if self.informed else ""
+        self._objects_sub = self._reader.create_subscription(
+            ObjectStateArray, self.object_state_topic, lambda msg: None, NEWEST) \
+            if self.informed else None
         actions = ReentrantCallbackGroup()  # execute callbacks wait for their goal's end
         self.pub_trajectory = self.create_publisher(JointTrajectory, "/joint_trajectory", 10)
         self.pub_status = self.create_publisher(TaskStatus, "/mpc/status", LATCHED)
         self.pub_diagnostics = self.create_publisher(MpcDiagnostics, "/mpc/diagnostics", 10)
         self.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED,
                                  callback_group=scene_group)
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR,
-                                 callback_group=inputs)
-        self.object_state_topic = prm["object_state_topic"] if self.informed else ""
-        if self.informed:
-            self.create_subscription(ObjectStateArray, self.object_state_topic,
-                                     self._on_objects, SENSOR, callback_group=inputs)
         self.create_subscription(RobotStatus, "/robot_status", self._on_robot_status, SENSOR,
                                  callback_group=inputs)
         self.create_subscription(PumpState, "/pump/state", self._on_pump, SENSOR,
-                                 callback_group=inputs)
-        self.create_subscription(WrenchStamped, "/external_wrench", self._on_wrench, SENSOR,
                                  callback_group=inputs)
         self.action_server = ActionServer(
             self, PackObject, "/pack_object", execute_callback=self._execute,
@@ -309,13 +322,38 @@ class MpcNode(Node):
         with self._mpc_lock:
             old, self.mpc, self.scene_id = self.mpc, mpc, scene.scene_id
         if old is not None:
-            self._finish(TaskStatus.OUTCOME_ABORTED, f"the scene changed (now {scene.scene_id})")
+            with self._lock:
+                episode = self._episode
+            self._finish(episode, TaskStatus.OUTCOME_ABORTED,
+                         f"the scene changed (now {scene.scene_id})")
             old.optimizer.close()
         self.get_logger().info(f"scene {scene.scene_id}: model with "
                                f"{len(mpc.world.object_names)} objects "
                                f"{list(mpc.world.object_names)}")
 
-    def _on_joint_state(self, msg: JointState) -> None:
+    @staticmethod
+    def _take(subscription):
+        """The newest unread sample of a polled subscription: (msg, received s) or None."""
+        if subscription is None:
+            return None
+        with subscription.handle:
+            taken = subscription.handle.take_message(subscription.msg_type, False)
+        if taken is None:
+            return None
+        msg, info = taken
+        received = (info or {}).get("received_timestamp") or 0
+        return msg, received * 1e-9 if received > 0 else time.time()
+
+    def _poll_inputs(self) -> None:
+        """Move the newest joint state and object states into the holders (optimiser thread)."""
+        taken = self._take(self._joint_sub)
+        if taken is not None:
+            self._on_joint_state(*taken)
+        taken = self._take(self._objects_sub)
+        if taken is not None:
+            self._on_objects(taken[0])
+
+    def _on_joint_state(self, msg: JointState, received: float) -> None:
         names = tuple(msg.name)
         cache = self._joint_order
         if cache is None or cache[0] != names:
@@ -331,7 +369,7 @@ class MpcNode(Node):
             return
         q = np.asarray(msg.position, dtype=float)[order]
         qd = np.asarray(msg.velocity, dtype=float)[order] if len(msg.velocity) else np.zeros(7)
-        self._joints.set(JointSample(from_time(msg.header.stamp), q, qd, time.monotonic()))
+        self._joints.set(JointSample(from_time(msg.header.stamp), q, qd, received))
 
     def _on_objects(self, msg: ObjectStateArray) -> None:
         poses, velocities = {}, {}
@@ -342,11 +380,15 @@ class MpcNode(Node):
         self._objects.set(ObjectsSample(from_time(msg.header.stamp), poses, velocities))
 
     def _on_robot_status(self, msg: RobotStatus) -> None:
-        if msg.mode == RobotStatus.MODE_FORCE_STOP:
-            with self._lock:
-                episode = self._episode
-                if episode is not None and not episode.finished and episode.force_stop is None:
-                    episode.force_stop = msg.fault or "the robot reported a force stop"
+        with self._lock:
+            episode = self._episode
+            if episode is None or episode.finished:
+                return
+            if msg.mode == RobotStatus.MODE_FORCE_STOP and episode.force_stop is None:
+                episode.force_stop = msg.fault or "the robot reported a force stop"
+            if episode.start_time is not None and math.isfinite(msg.external_force):
+                episode.force_sum += float(msg.external_force)
+                episode.force_count += 1
 
     def _on_pump(self, msg: PumpState) -> None:
         if msg.state == PumpState.STATE_DETACHED:
@@ -354,17 +396,6 @@ class MpcNode(Node):
                 episode = self._episode
                 if episode is not None and not episode.finished and episode.detached is None:
                     episode.detached = msg.error or "the pump lost the object"
-
-    def _on_wrench(self, msg: WrenchStamped) -> None:
-        f = msg.wrench.force
-        magnitude = math.sqrt(f.x * f.x + f.y * f.y + f.z * f.z)
-        if not math.isfinite(magnitude):
-            return
-        with self._lock:
-            episode = self._episode
-            if episode is not None and not episode.finished and episode.start_time is not None:
-                episode.force_sum += magnitude
-                episode.force_count += 1
 
     # ---- the action ----------------------------------------------------------------------------
     def _reject(self, text: str) -> GoalResponse:
@@ -464,10 +495,8 @@ class MpcNode(Node):
         episode.done.set()
         return True
 
-    def _finish(self, outcome: int, message: str) -> None:
-        """End the active episode and hold the robot where it is."""
-        with self._lock:
-            episode = self._episode
+    def _finish(self, episode: Episode | None, outcome: int, message: str) -> None:
+        """End an episode (if still running) and hold the robot where it is."""
         if episode is not None and self._end(episode, outcome, message):
             self._publish_hold(self._joints.get())
 
@@ -476,17 +505,19 @@ class MpcNode(Node):
         while self._running and self.context.ok():
             with self._lock:
                 episode = self._episode
-            if episode is None or episode.finished:
-                self._wake.wait(0.1)
-                self._wake.clear()
-                continue
             try:
+                self._poll_inputs()
+                if episode is None or episode.finished:
+                    self._wake.wait(IDLE_POLL)
+                    self._wake.clear()
+                    continue
                 ran = self._cycle(episode)
             except Exception as error:  # noqa: BLE001 - the thread must survive and report
                 if not (self._running and self.context.ok()):
                     return
-                self.get_logger().error(f"MPC cycle failed: {type(error).__name__}: {error}")
-                self._finish(TaskStatus.OUTCOME_ABORTED, f"optimiser error: {error}")
+                self.get_logger().error(f"MPC cycle failed: {type(error).__name__}: {error}",
+                                        throttle_duration_sec=1.0)
+                self._finish(episode, TaskStatus.OUTCOME_ABORTED, f"optimiser error: {error}")
                 continue
             if not ran:
                 time.sleep(BAD_STATE_RETRY)
@@ -499,7 +530,7 @@ class MpcNode(Node):
         if not (np.all(np.isfinite(joints.q)) and np.all(np.isfinite(joints.qd))
                 and math.isfinite(joints.stamp)):
             return "the joint state contains NaN or inf"
-        age = time.monotonic() - joints.received
+        age = time.time() - joints.received
         timeout = float(self.params["state_timeout"])
         if age > timeout:
             return f"the joint state is stale (none for {age:.2f} s)"
@@ -528,13 +559,13 @@ class MpcNode(Node):
         """One MPC cycle; False when it was skipped (bad or missing state)."""
         joints, objects = self._joints.get(), self._objects.get()
         if episode.cancel_requested:
-            self._finish(TaskStatus.OUTCOME_ABORTED, "canceled")
+            self._finish(episode, TaskStatus.OUTCOME_ABORTED, "canceled")
             return True
         if episode.force_stop is not None:
-            self._finish(TaskStatus.OUTCOME_FORCE_FAILURE, episode.force_stop)
+            self._finish(episode, TaskStatus.OUTCOME_FORCE_FAILURE, episode.force_stop)
             return True
         if episode.detached is not None:
-            self._finish(TaskStatus.OUTCOME_OBJECT_DETACHED, episode.detached)
+            self._finish(episode, TaskStatus.OUTCOME_OBJECT_DETACHED, episode.detached)
             return True
         mpc = self.mpc
         if mpc is None or mpc.task is not episode.task:
@@ -548,7 +579,7 @@ class MpcNode(Node):
                 reached = " after reaching FINE-TUNE" if episode.reached_fine_tune else ""
                 outcome = TaskStatus.OUTCOME_SUCCESS if episode.reached_fine_tune \
                     else TaskStatus.OUTCOME_TIMEOUT
-                self._finish(outcome, f"time limit of {episode.time_limit:g} s reached"
+                self._finish(episode, outcome, f"time limit of {episode.time_limit:g} s reached"
                              f"{reached} (stage {episode.stage})")
                 return True
         model_objects = mpc.world.object_names
@@ -582,14 +613,15 @@ class MpcNode(Node):
 
         finish = None
         if plan.stage == DONE:
-            finish = "the held object is within the fine-tune tolerance of the pack pose (DONE)"
+            finish = ("the held object reached the container base (FINE-TUNE) and is within "
+                      "the fine-tune tolerance of the pack pose (DONE)")
         elif plan.stage == FINE_TUNE and not self.params["continue_to_done"]:
             finish = "the held object reached the container base (FINE-TUNE)"
         if finish is None:
             self._publish_plan(plan)
         self._publish_cycle(episode, plan)
         if finish is not None:
-            self._finish(TaskStatus.OUTCOME_SUCCESS, finish)
+            self._finish(episode, TaskStatus.OUTCOME_SUCCESS, finish)
         return True
 
     # ---- output --------------------------------------------------------------------------------
@@ -678,6 +710,7 @@ class MpcNode(Node):
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
+        self._reader.destroy_node()
         with self._lock:
             episode = self._episode
         if episode is not None and not episode.finished:
@@ -702,7 +735,8 @@ def main(args=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, OSError) as error:  # bad parameters or weights file: one readable line
+    except (ValueError, OSError, ParameterException) as error:
+        # a bad parameter (type, range), weights or catalogue file: one readable line
         print(f"packitin mpc: {error}")
         raise SystemExit(2) from None
     finally:

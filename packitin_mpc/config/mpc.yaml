@@ -1,0 +1,26 @@
+# Parameters of the MPC node (packitin_mpc). Every one is described by
+# `ros2 param describe /mpc <name>`; these are the defaults (the paper's T, dt and stages).
+# All are read at start-up (read-only).
+mpc:
+  ros__parameters:
+    horizon: 100                   # T, model steps of the optimised trajectory (0.6 s)
+    timestep: 0.006                # s, dt of the MPC's model
+    derivative_interval: 10        # finite-difference derivatives every k-th step
+    threads: 2                     # derivative and rollout threads
+    iterations_per_cycle: 1        # iLQR iterations per published trajectory
+    uninformed_physics: false      # the Uninformed Physics baseline: no container objects
+    object_state_topic: /estimator/objects  # or /ground_truth/objects (simulation only)
+    state_timeout: 0.25            # s: joint state not received for this long (wall), or
+                                   # object states this far from the joint state (sim): stale
+    weights_file: ""               # per-stage cost weights; empty = config/weights.yaml
+    catalogue_file: ""             # container walls (not in /scene); empty = packitin_sim's
+    joint_names: [panda_joint1, panda_joint2, panda_joint3, panda_joint4, panda_joint5,
+                  panda_joint6, panda_joint7]
+    thresholds:
+      clearance: 0.12              # m, dz of the pre-pack pose above the pack pose
+      pre_pack_tolerance: 0.03     # m, 3D distance to the pre-pack pose that ends PRE-PACK
+      base_tolerance: 0.015        # m above the pack height that counts as the base (INSERT)
+      fine_tune_tolerance: 0.015   # m, 3D distance to the pack pose that ends FINE-TUNE
+    time_limit: 20.0               # s of sim time when a goal's time_limit is 0 (the paper's)
+    continue_to_done: false        # false: succeed and hold at FINE-TUNE (the paper's success)
+    log_throttle: 2.0              # s between two warnings of the same kind

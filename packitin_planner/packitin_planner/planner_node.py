@@ -24,6 +24,7 @@ import rclpy
 from geometry_msgs.msg import Point
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -370,7 +371,8 @@ def main(args=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as error:  # bad parameters, catalogue or scene file: one readable line
+    except (ValueError, OSError, ParameterException) as error:
+        # bad parameters, catalogue or scene file: one readable line
         print(f"packitin planner: {error}")
         raise SystemExit(2) from None
     finally:

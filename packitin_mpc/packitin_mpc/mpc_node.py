@@ -43,6 +43,7 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Pose
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.exceptions import ParameterException
@@ -468,37 +469,50 @@ class MpcNode(Node):
                                      message="internal error: unknown goal")
         while not episode.done.wait(0.1):
             if not (self._running and self.context.ok()):
-                self._end(episode, TaskStatus.OUTCOME_ABORTED, "the MPC node is shutting down")
-        if episode.outcome == TaskStatus.OUTCOME_SUCCESS:
-            goal_handle.succeed()
-        elif goal_handle.is_cancel_requested:
-            goal_handle.canceled()
-        else:
-            goal_handle.abort()
+                with self._lock:
+                    if not episode.finished:
+                        episode.outcome = TaskStatus.OUTCOME_ABORTED
+                        episode.message = "the MPC node is shutting down"
+                break
+        try:
+            if episode.outcome == TaskStatus.OUTCOME_SUCCESS:
+                goal_handle.succeed()
+            elif goal_handle.is_cancel_requested:
+                goal_handle.canceled()
+            else:
+                goal_handle.abort()
+        except RCLError:
+            if self.context.ok():
+                raise  # only a shut-down context excuses a failed transition
         return PackObject.Result(outcome=episode.outcome, message=episode.message,
                                  execution_time=float(episode.execution_time),
                                  final_distance=episode.distance(),
                                  mean_ee_force=float(episode.mean_force()))
 
     # ---- ending a goal -------------------------------------------------------------------------
-    def _end(self, episode: Episode, outcome: int, message: str) -> bool:
-        """Record the end of an episode (once); True when this call ended it."""
+    def _end(self, episode: Episode, outcome: int, message: str, hold: bool = False) -> bool:
+        """Record the end of an episode (once), hold the robot if asked, publish the final
+        status, then release the result; True when this call ended it."""
         with self._lock:
             if episode.finished:
                 return False
             episode.outcome, episode.message = outcome, message
-        log = self.get_logger().info if outcome == TaskStatus.OUTCOME_SUCCESS \
-            else self.get_logger().warn
-        log(f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
-            f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m)")
-        self.pub_status.publish(self._status_message(episode, time_stamp=None))
-        episode.done.set()
+        try:
+            if hold:  # commanded before the result is out
+                self._publish_hold(self._joints.get())
+            log = self.get_logger().info if outcome == TaskStatus.OUTCOME_SUCCESS \
+                else self.get_logger().warn
+            log(f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
+                f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m)")
+            self.pub_status.publish(self._status_message(episode, time_stamp=None))
+        finally:
+            episode.done.set()  # even when publishing failed (a context shut down)
         return True
 
     def _finish(self, episode: Episode | None, outcome: int, message: str) -> None:
         """End an episode (if still running) and hold the robot where it is."""
-        if episode is not None and self._end(episode, outcome, message):
-            self._publish_hold(self._joints.get())
+        if episode is not None:
+            self._end(episode, outcome, message, hold=True)
 
     # ---- the optimiser thread ------------------------------------------------------------------
     def _optimiser_loop(self) -> None:

@@ -1,0 +1,313 @@
+"""The MPC node over real DDS, against the MuJoCo hardware node in the same process: a
+free-space goal to FINE-TUNE, status and diagnostics, and bad input (no state, a goal outside
+the container, NaN object states, cancel, preemption, timeout, detachment, force stop),
+the Uninformed Physics baseline and the console script with its YAML."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from action_msgs.msg import GoalStatus
+from geometry_msgs.msg import PoseStamped
+from rclpy.action import ActionClient
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+import ros_isolation
+from packitin_mpc.mpc_node import MpcNode
+from packitin_msgs.action import PackObject
+from packitin_msgs.msg import (
+    MpcDiagnostics,
+    ObjectState,
+    ObjectStateArray,
+    PumpState,
+    RobotStatus,
+    SceneDescription,
+    TaskStatus,
+)
+from packitin_sim import panda
+from packitin_sim.catalogue import load_catalogue
+from packitin_sim.hardware_node import HardwareNode
+from packitin_sim.ros_util import from_time, scene_description, set_pose, set_stamp
+from packitin_sim.scene import upright_scene
+
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+# One tuna can in the crate's far corner; the carton goes to the opposite side: free space.
+SCENE = upright_scene([(load_catalogue().get("tuna_can"), (0.62, 0.08))], scene_id="one_can")
+PACK = (0.5, -0.05, 0.01 + 0.105 / 2)  # the carton standing on the floor
+
+
+class Client:
+    """The test's node: the action client, and everything the MPC publishes."""
+
+    def __init__(self, graph, object_topic: str | None = None):
+        self.graph = graph
+        self.node = graph.create_node("mpc_test_client")
+        self.action = ActionClient(self.node, PackObject, "/pack_object")
+        self.trajectories: list[JointTrajectory] = []
+        self.statuses: list[TaskStatus] = []
+        self.diagnostics: list[MpcDiagnostics] = []
+        self.feedback: list = []
+        self.joint_stamp = 0.0
+        n = self.node
+        n.create_subscription(JointTrajectory, "/joint_trajectory", self.trajectories.append, 50)
+        n.create_subscription(TaskStatus, "/mpc/status", self.statuses.append, LATCHED)
+        n.create_subscription(MpcDiagnostics, "/mpc/diagnostics", self.diagnostics.append, 50)
+        self.scene_pub = n.create_publisher(SceneDescription, "/scene", LATCHED)
+        self.pump_pub = n.create_publisher(PumpState, "/pump/state", 10)
+        self.status_pub = n.create_publisher(RobotStatus, "/robot_status", 10)
+        # Object states published by the test itself, stamped with the latest joint state.
+        self.objects_mode: str | None = None  # None (publish nothing), "good" or "nan"
+        if object_topic:  # (a 500 Hz subscription slows everything in the process down)
+            n.create_subscription(JointState, "/joint_states", self._on_joints, 10)
+            self.objects_pub = n.create_publisher(ObjectStateArray, object_topic, 10)
+            n.create_timer(0.02, self._publish_objects)
+
+    def _on_joints(self, msg: JointState) -> None:
+        self.joint_stamp = from_time(msg.header.stamp)
+
+    def _publish_objects(self) -> None:
+        if self.objects_mode is None:
+            return
+        msg = ObjectStateArray()
+        set_stamp(msg.header.stamp, self.joint_stamp)
+        for placed in SCENE.placed_objects:
+            state = ObjectState(name=placed.name)
+            pos = (math.nan, *placed.pos[1:]) if self.objects_mode == "nan" else placed.pos
+            set_pose(state.pose, pos, placed.quat)
+            msg.objects.append(state)
+        self.objects_pub.publish(msg)
+
+    def plans(self) -> list[JointTrajectory]:
+        return [t for t in self.trajectories if len(t.points) > 1]
+
+    def holds(self) -> list[JointTrajectory]:
+        return [t for t in self.trajectories if len(t.points) == 1]
+
+    def send(self, position=PACK, time_limit: float = 0.0):
+        """Send a goal; returns its goal handle (accepted or not)."""
+        assert self.action.wait_for_server(timeout_sec=20.0), "no /pack_object server"
+        goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit))
+        goal.pack_pose.header.frame_id = "world"
+        p = goal.pack_pose.pose.position
+        p.x, p.y, p.z = (float(v) for v in position)
+        goal.pack_pose.pose.orientation.w = 1.0
+        future = self.action.send_goal_async(goal, feedback_callback=self.feedback.append)
+        self.graph.wait_for(future.done, 20.0, "the goal response")
+        return future.result()
+
+    def result(self, handle, timeout: float):
+        future = handle.get_result_async()
+        self.graph.wait_for(future.done, timeout, "the goal's result")
+        return future.result()
+
+    def wait_for_hold(self) -> None:
+        """The hold that follows the end of a goal (it may arrive after the result)."""
+        self.graph.wait_for(lambda: self.trajectories and len(self.trajectories[-1].points) == 1,
+                            5.0, "a hold trajectory")
+
+    def last_status_says(self, text: str) -> bool:
+        return bool(self.statuses) and text in self.statuses[-1].message
+
+
+def start_hardware(graph, tmp_path):
+    """The emulated robot in real time (free-space reaching succeeded in tries at 8 Hz
+    replanning as well as at the usual 15-25 Hz, so machine load does not decide the test)."""
+    path = SCENE.save(tmp_path / "scene.yaml")
+    return graph.add(HardwareNode(context=graph.context, parameter_overrides=[
+        Parameter("scene_file", value=str(path)), Parameter("held_mode", value="rigid"),
+        Parameter("mode", value="realtime"), Parameter("speed_factor", value=1.0)]))
+
+
+def start_mpc(graph, object_topic: str = "/ground_truth/objects", **parameters) -> MpcNode:
+    return graph.add(MpcNode(context=graph.context, parameter_overrides=[
+        Parameter("object_state_topic", value=object_topic),
+        *(Parameter(name, value=value) for name, value in parameters.items())]))
+
+
+def wait_ready(graph, mpc: MpcNode) -> None:
+    graph.wait_for(lambda: mpc.mpc is not None and mpc._joints.get() is not None
+                   and mpc._objects.get() is not None, 30.0, "the MPC's scene and states")
+
+
+def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_path):
+    graph = in_process_graph
+    start_hardware(graph, tmp_path)
+    mpc = start_mpc(graph)
+    client = Client(graph)
+    wait_ready(graph, mpc)
+
+    outside = client.send((0.9, 0.0, 0.06))
+    assert not outside.accepted
+    graph.wait_for(lambda: client.last_status_says("outside the container"), 10.0,
+                   "the rejection on /mpc/status")
+    assert not client.trajectories
+
+    handle = client.send()
+    assert handle.accepted
+    started = time.monotonic()
+    response = client.result(handle, timeout=90.0)
+    wall = time.monotonic() - started
+    result = response.result
+    assert response.status == GoalStatus.STATUS_SUCCEEDED, result.message
+    assert result.outcome == TaskStatus.OUTCOME_SUCCESS, result.message
+    assert "(FINE-TUNE)" in result.message  # possibly DONE in the same cycle
+    assert 0.0 < result.execution_time < 20.0, result.execution_time
+    # At FINE-TUNE the carton is within the base tolerance (1.5 cm) of the pack height.
+    assert result.final_distance < 0.05, result.final_distance
+    assert math.isfinite(result.mean_ee_force) and result.mean_ee_force >= 0.0
+    print(f"FINE-TUNE after {result.execution_time:.2f} s of sim time, {wall:.1f} s wall, "
+          f"{mpc.cycles} cycles, final distance {result.final_distance:.3f} m, iteration "
+          f"{np.mean([d.iteration_time for d in client.diagnostics]):.3f} s, "
+          f"replan {np.mean([d.replan_rate for d in client.diagnostics]):.1f} Hz")
+
+    graph.wait_for(lambda: client.statuses[-1].outcome == TaskStatus.OUTCOME_SUCCESS, 5.0,
+                   "the final status")
+    assert client.statuses[0].stage == TaskStatus.STAGE_IDLE  # the rejection, before any goal
+    stages = [s.stage for s in client.statuses[1:] if s.outcome == TaskStatus.OUTCOME_RUNNING]
+    assert stages[0] == TaskStatus.STAGE_PRE_PACK
+    assert TaskStatus.STAGE_INSERT in stages and sorted(stages) == stages  # never back
+    final = client.statuses[-1]
+    assert final.stage in (TaskStatus.STAGE_FINE_TUNE, TaskStatus.STAGE_DONE)
+    assert final.distance_to_goal == pytest.approx(result.final_distance)
+    assert final.pack_pose.position.x == pytest.approx(PACK[0])
+
+    diagnostics = client.diagnostics
+    assert len(diagnostics) >= 10
+    cycles = [d.cycle for d in diagnostics]
+    assert cycles == sorted(cycles) and len(set(cycles)) == len(cycles)
+    for d in diagnostics:
+        assert 0.0 < d.iteration_time < 2.0
+        assert d.derivative_time + d.backward_pass_time + d.rollout_time <= d.iteration_time
+        assert math.isfinite(d.cost) and math.isfinite(d.cost_reduction)
+        assert 0.0 <= d.step_size <= 1.0 and d.regularization > 0.0
+        assert d.derivative_interval == 10
+    assert 2.0 < diagnostics[-1].replan_rate < 100.0
+    assert client.feedback and client.feedback[-1].feedback.execution_time > 0.0
+
+    plans = client.plans()
+    assert len(plans) >= 10
+    first = plans[0]
+    assert list(first.joint_names) == list(panda.JOINT_NAMES)
+    assert len(first.points) == 101 and len(first.points[0].effort) == 7
+    stamps = [from_time(t.header.stamp) for t in plans]
+    assert stamps == sorted(stamps) and stamps[0] > 0.0
+    # After the end: one hold at the current position, no more plans.
+    graph.wait_for(lambda: len(client.holds()) == 1, 5.0, "the hold after the goal")
+    hold = client.trajectories[-1]
+    assert len(hold.points) == 1 and not any(hold.points[0].velocities)
+    count = len(client.trajectories)
+    time.sleep(0.3)
+    assert len(client.trajectories) == count
+
+
+def test_without_a_scene_or_state_goals_are_rejected_and_nothing_is_published(
+        in_process_graph):
+    graph = in_process_graph
+    mpc = start_mpc(graph)
+    client = Client(graph)
+    assert not client.send().accepted
+    graph.wait_for(lambda: client.last_status_says("no scene yet"), 10.0, "the reason")
+    client.scene_pub.publish(scene_description(SCENE))
+    graph.wait_for(lambda: mpc.mpc is not None, 10.0, "the model from /scene")
+    assert not client.send().accepted
+    graph.wait_for(lambda: client.last_status_says("no joint state"), 10.0, "the reason")
+    time.sleep(0.3)
+    assert not client.trajectories and mpc.trajectories_published == 0
+
+
+def test_nan_states_are_skipped_with_holds_and_every_other_way_a_goal_ends(
+        in_process_graph, tmp_path):
+    """NaN object states, then cancel, preemption, timeout, detachment and force stop."""
+    graph = in_process_graph
+    start_hardware(graph, tmp_path)
+    mpc = start_mpc(graph, "/test/objects")
+    client = Client(graph, "/test/objects")
+    client.objects_mode = "nan"
+    wait_ready(graph, mpc)
+
+    handle = client.send()
+    assert handle.accepted  # states exist; a NaN one is skipped cycle by cycle
+    graph.wait_for(lambda: mpc.skipped_cycles >= 5 and client.holds(), 10.0,
+                   "skipped cycles and a hold")
+    assert not client.plans() and mpc.cycles == 0 and not client.diagnostics
+    np.testing.assert_allclose(client.holds()[0].points[0].positions, panda.HOME_QPOS,
+                               atol=0.01)
+    client.objects_mode = "good"
+    graph.wait_for(lambda: len(client.plans()) >= 2, 20.0, "plans from good states")
+    cancel = handle.cancel_goal_async()
+    graph.wait_for(cancel.done, 10.0, "the cancel response")
+    response = client.result(handle, timeout=10.0)
+    assert response.status == GoalStatus.STATUS_CANCELED
+    assert response.result.outcome == TaskStatus.OUTCOME_ABORTED
+    client.wait_for_hold()
+
+    plans = len(client.plans())
+    first = client.send()
+    graph.wait_for(lambda: len(client.plans()) > plans, 20.0, "a plan")
+    second = client.send(time_limit=0.3)
+    assert second.accepted
+    response = client.result(first, timeout=10.0)
+    assert response.status == GoalStatus.STATUS_ABORTED
+    assert response.result.outcome == TaskStatus.OUTCOME_ABORTED
+    assert response.result.message == "preempted by a new goal"
+    response = client.result(second, timeout=20.0)
+    assert response.status == GoalStatus.STATUS_ABORTED
+    assert response.result.outcome == TaskStatus.OUTCOME_TIMEOUT, response.result.message
+    assert response.result.execution_time == pytest.approx(0.3, abs=0.15)
+
+    for publish, outcome, text in (
+            (lambda: client.pump_pub.publish(PumpState(state=PumpState.STATE_DETACHED,
+                                                       error="pulled off")),
+             TaskStatus.OUTCOME_OBJECT_DETACHED, "pulled off"),
+            (lambda: client.status_pub.publish(RobotStatus(mode=RobotStatus.MODE_FORCE_STOP,
+                                                           fault="too hard")),
+             TaskStatus.OUTCOME_FORCE_FAILURE, "too hard")):
+        plans = len(client.plans())
+        handle = client.send()
+        assert handle.accepted
+        graph.wait_for(lambda n=plans: len(client.plans()) > n, 20.0, "a plan")
+        publish()
+        response = client.result(handle, timeout=10.0)
+        assert response.status == GoalStatus.STATUS_ABORTED
+        assert response.result.outcome == outcome and response.result.message == text
+        client.wait_for_hold()
+
+
+def test_uninformed_physics_plans_without_objects_or_their_states(in_process_graph, tmp_path):
+    graph = in_process_graph
+    start_hardware(graph, tmp_path)
+    mpc = start_mpc(graph, "/nobody/publishes/this", uninformed_physics=True)
+    client = Client(graph)
+    graph.wait_for(lambda: mpc.mpc is not None and mpc._joints.get() is not None, 30.0,
+                   "the MPC's scene and joint state")
+    assert mpc.mpc.world.object_names == [] and mpc._objects.get() is None
+    handle = client.send()
+    assert handle.accepted
+    graph.wait_for(lambda: len(client.plans()) >= 2, 20.0, "plans")
+    handle.cancel_goal_async()
+    assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
+
+
+MPC_EXE = str(Path(sys.executable).parent / "packitin_mpc")
+MPC_YAML = str(Path(__file__).resolve().parent.parent / "packitin_mpc/config/mpc.yaml")
+
+
+def test_the_console_script_reads_the_yaml_and_stops_on_a_bad_file_with_one_line(tmp_path):
+    """Every value of mpc.yaml has its parameter's type (or rclpy would fail with a
+    traceback); a weights file that is not there is one line and exit code 2."""
+    result = subprocess.run([MPC_EXE, "--ros-args", "--params-file", MPC_YAML, "-p",
+                             f"weights_file:={tmp_path / 'missing.yaml'}"],
+                            capture_output=True, text=True, timeout=60,
+                            env=ros_isolation.isolated_ros_env())
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stdout.startswith("packitin mpc: ") and "missing.yaml" in result.stdout

@@ -55,7 +55,6 @@ from packitin_estimator.physics_estimator import (
     InputError,
     PhysicsEstimator,
 )
-from packitin_estimator.scene_from_msg import scene_from_description
 from packitin_msgs.msg import (
     MocapFrame,
     ObjectState,
@@ -66,6 +65,7 @@ from packitin_msgs.msg import (
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import declare, from_time, set_pose, set_stamp, set_xyz
+from packitin_sim.scene_msg import scene_from_description
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      reliability=ReliabilityPolicy.RELIABLE)

@@ -66,10 +66,10 @@ from packitin_msgs.msg import (
     SceneDescription,
     TaskStatus,
 )
-from packitin_planner.scene_msg import scene_from_description
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import declare, from_pose, from_time, set_stamp
+from packitin_sim.scene_msg import scene_from_description
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      reliability=ReliabilityPolicy.RELIABLE)

@@ -41,10 +41,10 @@ from packitin_planner.placement import (
     PlannerSettings,
     PlanningInputError,
 )
-from packitin_planner.scene_msg import poses_from_states, scene_from_description
 from packitin_sim.catalogue import ObjectSpec, load_catalogue
 from packitin_sim.ros_util import declare, set_pose, to_pose
 from packitin_sim.scene import Scene
+from packitin_sim.scene_msg import poses_from_states, scene_from_description
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      reliability=ReliabilityPolicy.RELIABLE)

@@ -5,10 +5,10 @@ import math
 import pytest
 
 from packitin_msgs.msg import ObjectDescription, ObjectState, ObjectStateArray
-from packitin_planner.scene_msg import poses_from_states, scene_from_description
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import scene_description, set_pose
 from packitin_sim.scene import generate_scene
+from packitin_sim.scene_msg import poses_from_states, scene_from_description
 
 
 def test_a_scene_survives_the_round_trip_through_its_message():
@@ -18,7 +18,11 @@ def test_a_scene_survives_the_round_trip_through_its_message():
     assert back.container == scene.container  # walls, friction, colour from the catalogue
     assert back.object_specs == scene.object_specs
     assert back.object_to_pack == scene.object_to_pack
-    assert back.placed_objects == scene.placed_objects
+    for placed, original in zip(back.placed_objects, scene.placed_objects, strict=True):
+        assert placed.name == original.name
+        assert placed.pos == original.pos
+        # quaternions are normalised on the way in
+        assert placed.quat == pytest.approx(original.quat, abs=1e-12)
     assert (back.scene_id, back.seed) == (scene.scene_id, scene.seed)
 
 
@@ -55,3 +59,15 @@ def test_poses_from_states():
     assert list(poses) == ["a", "b"]
     assert poses["b"][0].tolist() == [1.0, 2.0, 3.0]
     assert poses["b"][1].tolist() == [0.0, 1.0, 0.0, 0.0]
+
+
+def test_repeated_names_and_zero_quaternions_are_refused():
+    msg = scene_description(generate_scene(2))
+    msg.objects[1].name = msg.objects[0].name
+    with pytest.raises(ValueError, match="repeats"):
+        scene_from_description(msg)
+    msg = scene_description(generate_scene(2))
+    orientation = msg.objects[0].pose.orientation
+    orientation.w = orientation.x = orientation.y = orientation.z = 0.0
+    with pytest.raises(ValueError, match="quaternion"):
+        scene_from_description(msg)

@@ -37,12 +37,9 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -64,7 +61,7 @@ from packitin_msgs.msg import (
 )
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import declare, from_time, set_pose, set_stamp, set_xyz
+from packitin_sim.ros_util import declare, from_time, run_node, set_pose, set_stamp, set_xyz
 from packitin_sim.scene_msg import scene_from_description
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -324,22 +321,7 @@ class EstimatorNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = EstimatorNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError, ParameterException) as error:  # bad parameters: one line
-        print(f"packitin estimator: {error}")
-        raise SystemExit(2) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(EstimatorNode, "estimator", args=args)
 
 
 if __name__ == "__main__":

@@ -46,8 +46,6 @@ from geometry_msgs.msg import Pose
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -68,7 +66,7 @@ from packitin_msgs.msg import (
 )
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import declare, from_pose, from_time, set_stamp
+from packitin_sim.ros_util import declare, from_pose, from_time, run_node, set_stamp
 from packitin_sim.scene_msg import scene_from_description
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -740,23 +738,7 @@ class MpcNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = MpcNode()
-        executor = MultiThreadedExecutor(num_threads=3)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError, ParameterException) as error:
-        # a bad parameter (type, range), weights or catalogue file: one readable line
-        print(f"packitin mpc: {error}")
-        raise SystemExit(2) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(MpcNode, "mpc", executor_threads=3, args=args)
 
 
 if __name__ == "__main__":

@@ -20,12 +20,9 @@ import traceback
 
 import mujoco.rollout
 import numpy as np
-import rclpy
 from geometry_msgs.msg import Point
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
@@ -42,7 +39,7 @@ from packitin_planner.placement import (
     PlanningInputError,
 )
 from packitin_sim.catalogue import ObjectSpec, load_catalogue
-from packitin_sim.ros_util import declare, set_pose, to_pose
+from packitin_sim.ros_util import declare, run_node, set_pose, to_pose
 from packitin_sim.scene import Scene
 from packitin_sim.scene_msg import poses_from_states, scene_from_description
 
@@ -362,23 +359,7 @@ def _summary(result: PlacementResult) -> str:
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlannerNode()
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError, ParameterException) as error:
-        # bad parameters, catalogue or scene file: one readable line
-        print(f"packitin planner: {error}")
-        raise SystemExit(2) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(PlannerNode, "planner", executor_threads=2, args=args)
 
 
 if __name__ == "__main__":

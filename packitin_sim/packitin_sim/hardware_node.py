@@ -21,8 +21,6 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy._rclpy_pybind11 import RCLError
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -49,6 +47,7 @@ from packitin_sim.render import render_png
 from packitin_sim.ros_util import (
     declare,
     from_time,
+    run_node,
     scene_description,
     set_pose,
     set_stamp,
@@ -512,23 +511,7 @@ class HardwareNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = HardwareNode()
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError, ParameterException) as error:
-        # bad parameters or scene file: one readable line
-        print(f"packitin hardware: {error}")
-        raise SystemExit(2) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(HardwareNode, "hardware", executor_threads=2, args=args)
 
 
 if __name__ == "__main__":

@@ -98,3 +98,36 @@ def scene_description(scene, source_file: str = ""):
     msg.objects = [object_description(scene.spec(p.name), p.pos, p.quat)
                    for p in scene.placed_objects]
     return msg
+
+
+def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> None:
+    """The main() of every PackItIn node: init, spin until Ctrl-C or shutdown, clean up.
+
+    A bad parameter (type, range, choice) or an unreadable file raised while the node is built
+    ends the process with one readable line and exit code 2, never a traceback.
+    """
+    import rclpy
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import (
+        ExternalShutdownException,
+        MultiThreadedExecutor,
+        SingleThreadedExecutor,
+    )
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        executor = (MultiThreadedExecutor(num_threads=executor_threads) if executor_threads > 1
+                    else SingleThreadedExecutor())
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, OSError, ParameterException) as error:
+        print(f"packitin {label}: {error}")
+        raise SystemExit(2) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

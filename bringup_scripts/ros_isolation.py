@@ -47,6 +47,17 @@ def isolate_this_process(domain_id: int | None = None) -> int:
     return int(env["ROS_DOMAIN_ID"])
 
 
+def join_graph_locally() -> int:
+    """For tools that join an existing graph (recorder, replay): keep the caller's
+    ROS_DOMAIN_ID (the graph's; 0 when unset, as ROS does) but never leave this machine."""
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.pop("ROS_LOCALHOST_ONLY", None)
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if sys.prefix not in prefixes:
+        os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join([sys.prefix, *prefixes])
+    return int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+
+
 class NodeProcesses:
     """Node processes started in their own process groups, all stopped by stop_all().
 

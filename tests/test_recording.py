@@ -1,0 +1,263 @@
+"""Recording a live graph into a rosbag2 MCAP bag (bringup_scripts/recorder.py) and replaying it
+(bringup_scripts/replay.py): clean stop, SIGKILL recovery, latched topics, custom_data."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.rosbag2 import Reader
+from ruamel.yaml import YAML
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from packitin_msgs.msg import SceneDescription
+
+SCRIPTS = Path(__file__).resolve().parent.parent / "bringup_scripts"
+RECORDER = SCRIPTS / "recorder.py"
+REPLAY = SCRIPTS / "replay.py"
+sys.path.insert(0, str(SCRIPTS))
+
+import recorder  # noqa: E402
+import replay  # noqa: E402
+
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+TOPICS = ("/chatter", "/joint_states", "/scene")
+
+
+def _start_talkers(graph):
+    """/chatter (String, 20 Hz), /joint_states (JointState, 50 Hz), /scene latched, once."""
+    node = graph.create_node("talkers")
+    scene_pub = node.create_publisher(SceneDescription, "/scene", LATCHED)
+    scene = SceneDescription(scene_id="scene_under_test", seed=7, h_max=0.25)
+    scene.container_size = [0.3, 0.4, 0.2]
+    scene_pub.publish(scene)  # before the recorder exists: it must get it as a late joiner
+    chatter = node.create_publisher(String, "/chatter", 10)
+    joints = node.create_publisher(JointState, "/joint_states", 10)
+    sent = Counter()
+
+    def say():
+        chatter.publish(String(data=f"hello {sent['/chatter']}"))
+        sent["/chatter"] += 1
+
+    def move():
+        msg = JointState(name=[f"fr3_joint{i}" for i in range(1, 8)],
+                         position=[0.1 * i for i in range(7)], velocity=[0.0] * 7)
+        msg.header.stamp = node.get_clock().now().to_msg()
+        joints.publish(msg)
+        sent["/joint_states"] += 1
+
+    def quietly(callback):  # a last tick may race the graph's shutdown at the test's end
+        def tick():
+            if graph.context.ok():
+                try:
+                    callback()
+                except Exception:
+                    if graph.context.ok():
+                        raise
+        return tick
+
+    node.create_timer(0.05, quietly(say))
+    node.create_timer(0.02, quietly(move))
+    return node, sent
+
+
+def _record(process_graph, bag: Path, seconds: float, *extra: str):
+    """Start the recorder process and wait until it subscribed to every talker topic."""
+    talkers, _ = _start_talkers(process_graph.local)
+    proc = process_graph.start_python(
+        "recorder", RECORDER, "--out", str(bag), "--custom", "scene=scene_under_test",
+        "seed=7", "method=test", *extra)
+    process_graph.local.wait_for(
+        lambda: all(talkers.count_subscribers(t) >= 1 for t in TOPICS), 30.0,
+        "the recorder to subscribe to every topic")
+    time.sleep(seconds)
+    assert proc.poll() is None, process_graph.processes.log_text("recorder")
+    return proc
+
+
+def _metadata(bag: Path) -> dict:
+    return YAML(typ="safe").load((bag / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"]
+
+
+def _assert_bag_reads_back(bag: Path, expect_custom: bool = True) -> Counter:
+    info = _metadata(bag)
+    meta_counts = {t["topic_metadata"]["name"]: t["message_count"]
+                   for t in info["topics_with_message_count"]}
+    assert info["version"] == 9 and info["storage_identifier"] == "mcap"
+    assert info["message_count"] == sum(meta_counts.values())
+    if expect_custom:
+        custom = info["custom_data"]
+        assert custom["scene"] == "scene_under_test" and custom["seed"] == "7"
+        assert custom["method"] == "test" and custom["run_id"] and custom["code_version"]
+
+    # rosbags, with the project's types registered from the installed .msg files
+    typestore = recorder.make_typestore()
+    rosbags_counts = Counter()
+    with Reader(bag) as reader:
+        assert reader.message_count == info["message_count"]
+        for connection, _, data in reader.messages():
+            msg = typestore.deserialize_cdr(data, connection.msgtype)
+            rosbags_counts[connection.topic] += 1
+            if connection.topic == "/scene":
+                assert msg.scene_id == "scene_under_test" and msg.seed == 7
+            if connection.topic == "/joint_states":
+                assert list(msg.name) == [f"fr3_joint{i}" for i in range(1, 8)]
+        latched = [c for c in reader.connections if c.topic == "/scene"]
+        assert latched and recorder.is_latched(latched[0].ext.offered_qos_profiles)
+    assert dict(rosbags_counts) == meta_counts
+
+    # mcap's own reader, decoding with the schemas stored in the file
+    mcap_counts = Counter()
+    chatter = []
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        for _, channel, _, decoded in make_reader(
+                f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            mcap_counts[channel.topic] += 1
+            if channel.topic == "/chatter":
+                chatter.append(int(decoded.data.split()[1]))
+    assert dict(mcap_counts) == meta_counts
+    assert chatter == list(range(chatter[0], chatter[0] + len(chatter))), "lost or reordered"
+    return mcap_counts
+
+
+def test_recorder_stopped_with_sigint_writes_a_complete_bag(process_graph, tmp_path):
+    bag = tmp_path / "run_bag"
+    _record(process_graph, bag, 2.0)
+    returncode = process_graph.processes.stop("recorder", signal.SIGINT, timeout=15.0)
+    assert returncode == 0, process_graph.processes.log_text("recorder")
+    assert recorder.bag_is_complete(bag)
+    counts = _assert_bag_reads_back(bag)
+    assert counts["/scene"] == 1
+    assert counts["/chatter"] >= 20 and counts["/joint_states"] >= 50
+    assert "/rosout" not in counts and "/parameter_events" not in counts
+
+    info = replay.summary(bag)  # the offline summary, no ROS
+    assert info["topics"]["/scene"]["latched"] and info["topics"]["/chatter"]["count"] > 0
+    assert info["custom_data"]["scene"] == "scene_under_test" and info["duration_s"] > 1.0
+
+
+def test_recorder_killed_leaves_a_readable_bag(process_graph, tmp_path):
+    bag = tmp_path / "killed_bag"
+    _record(process_graph, bag, 2.0, "--flush-period", "0.3")
+    process_graph.processes.stop("recorder", signal.SIGKILL)
+    # The recorder checkpoints the bag every flush period: what a kill leaves is the complete
+    # bag of the last checkpoint. (A kill during a checkpoint, a few ms of every 0.3 s, leaves a
+    # torn summary instead; replay.open_bag recovers that, see the test below.)
+    if not recorder.bag_is_complete(bag):
+        pytest.skip("the kill hit a checkpoint (rare); covered by the torn-bag test")
+    counts = _assert_bag_reads_back(bag)
+    assert counts["/scene"] == 1 and counts["/chatter"] >= 10 and counts["/joint_states"] >= 25
+    assert replay.open_bag(bag) == bag
+    schemas, channels, messages = recorder.scan_mcap(next(bag.glob("*.mcap")))
+    assert len(messages) == sum(counts.values())
+
+
+def test_torn_bag_is_recovered_up_to_its_last_complete_chunk(process_graph, tmp_path):
+    bag = tmp_path / "torn_bag"
+    _record(process_graph, bag, 1.5, "--flush-period", "0.3")
+    # A clean stop, then a deterministic tear: cut through the last chunk, as a kill in the
+    # middle of a checkpoint would leave the file.
+    process_graph.processes.stop("recorder", signal.SIGINT)
+    mcap_file = next(bag.glob("*.mcap"))
+    with open(mcap_file, "rb") as f:
+        summary = make_reader(f).get_summary()
+    last = max(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    total = summary.statistics.message_count
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
+    assert not recorder.bag_is_complete(bag)
+    schemas, channels, messages = recorder.scan_mcap(mcap_file)
+    assert {c.topic for c in channels.values()} == set(TOPICS)
+    assert 25 <= len(messages) < total, "everything but the torn last chunk"
+
+    recovered = replay.open_bag(bag)  # replay's reader path recovers automatically
+    assert recovered != bag and recorder.bag_is_complete(recovered)
+    counts = _assert_bag_reads_back(recovered)
+    assert sum(counts.values()) == len(messages) and counts["/scene"] == 1
+    assert replay.summary(bag)["custom_data"]["recovered_from"] == str(bag)
+
+
+def _write_test_bag(path: Path) -> list[str]:
+    """A bag written ROS-free: a latched /scene at t0, then 10 /chatter messages over 1-2 s."""
+    from rclpy.serialization import serialize_message
+
+    bag = recorder.BagRecorder(path, custom_data={"scene": "replayed"})
+    latched = recorder.qos_to_rosbags(LATCHED)
+    bag.add_topic("/scene", "packitin_msgs/msg/SceneDescription", [latched])
+    bag.add_topic("/chatter", "std_msgs/msg/String",
+                  [recorder.qos_to_rosbags(QoSProfile(depth=10))])
+    t0 = 1_700_000_000_000_000_000
+    bag.write("/scene", t0, serialize_message(SceneDescription(scene_id="replayed", seed=3)))
+    texts = [f"replayed {i}" for i in range(10)]
+    for i, text in enumerate(texts):
+        bag.write("/chatter", t0 + 1_000_000_000 + i * 100_000_000,
+                  serialize_message(String(data=text)))
+    bag.close()
+    return texts
+
+
+def test_replay_republishes_with_latched_topics_transient_local(process_graph, tmp_path):
+    from rosgraph_msgs.msg import Clock
+
+    bag = tmp_path / "replay_bag"
+    texts = _write_test_bag(bag)
+    graph = process_graph.local
+    node = graph.create_node("listener")
+    received, clocks, scenes = [], [], []
+    node.create_subscription(String, "/chatter", lambda m: received.append(m.data), 10)
+    node.create_subscription(Clock, "/clock", lambda m: clocks.append(m.clock.sec), 10)
+    start = time.monotonic()
+    proc = process_graph.start_python("replay", REPLAY, str(bag), "--clock", "--hold", "20")
+    graph.wait_for(lambda: node.count_publishers("/scene") >= 1, 30.0, "replay's publishers")
+    # Subscribe to the latched topic only now, after the replay started: transient_local
+    # durability must still deliver the scene published at the bag's first instant.
+    graph.wait_for(lambda: len(received) >= 1, 30.0, "the first replayed /chatter message")
+    node.create_subscription(SceneDescription, "/scene",
+                             lambda m: scenes.append(m.scene_id), LATCHED)
+    graph.wait_for(lambda: len(received) == len(texts), 30.0, "every /chatter message")
+    graph.wait_for(lambda: scenes == ["replayed"], 10.0, "the latched /scene")
+    assert received == texts
+    assert time.monotonic() - start >= 1.0, "original timing (1 s before the first chatter)"
+    assert clocks and set(clocks) <= {1_700_000_000, 1_700_000_001, 1_700_000_002}
+    assert proc.poll() is None
+
+
+@pytest.mark.parametrize("rate", [0.0, -1.0])
+def test_replay_rejects_non_positive_rates(tmp_path, rate):
+    with pytest.raises(ValueError):
+        replay.Player(None, tmp_path / "missing", rate=rate)
+
+
+def test_every_checkpoint_is_a_complete_bag(tmp_path):
+    """ROS-free: after each flush the file on disk reads back whole, counts matching."""
+    from rclpy.serialization import serialize_message
+
+    bag = recorder.BagRecorder(tmp_path / "checkpoints", custom_data={"seed": "1"})
+    assert recorder.bag_is_complete(bag.path)  # checkpointed (empty) from the start
+    bag.add_topic("/chatter", "std_msgs/msg/String")
+    for round_ in range(3):
+        for i in range(4):
+            bag.write("/chatter", 10 * round_ + i, serialize_message(String(data=f"{round_}.{i}")))
+        bag.flush()
+        assert recorder.bag_is_complete(bag.path)
+        with Reader(bag.path) as reader:
+            assert reader.message_count == 4 * (round_ + 1)
+            assert len(list(reader.messages())) == 4 * (round_ + 1)
+        with open(next(bag.path.glob("*.mcap")), "rb") as f:
+            assert make_reader(f).get_summary().statistics.message_count == 4 * (round_ + 1)
+    bag.write("/chatter", 100, serialize_message(String(data="last")))
+    bag.close()
+    info = replay.summary(bag.path)
+    assert info["message_count"] == 13 and info["custom_data"]["seed"] == "1"
+    _, messages = replay.read_messages(bag.path)
+    assert [t for _, t, _ in messages] == [0, 1, 2, 3, 10, 11, 12, 13, 20, 21, 22, 23, 100]

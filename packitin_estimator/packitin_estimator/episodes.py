@@ -19,24 +19,10 @@ import numpy as np
 
 from packitin_sim import panda
 from packitin_sim.catalogue import Catalogue, load_catalogue
-from packitin_sim.emulator import ControllerConfig, Emulator
+from packitin_sim.emulator import ControllerConfig, Emulator, Rate
 from packitin_sim.mocap import MocapBodyReading, MocapSystem, default_camera_positions
 from packitin_sim.scene import PlacedObject, Scene, object_aabb
 from packitin_sim.world import Mismatch, World, WorldOptions
-
-
-class Rate:
-    """Fires at a fixed rate of sim time (as the hardware node's publishers do)."""
-
-    def __init__(self, hz: float):
-        self.period = 1.0 / hz
-        self.next = 0.0
-
-    def due(self, t: float) -> bool:
-        if t + 1e-9 < self.next:
-            return False
-        self.next = max(self.next + self.period, t + 0.5 * self.period)
-        return True
 
 
 def tip_ik(world: World, target: np.ndarray, q_init: np.ndarray, iterations: int = 200,

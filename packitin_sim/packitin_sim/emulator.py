@@ -52,6 +52,21 @@ class PumpReading:
     moment: float      # Nm about the tip
 
 
+class Rate:
+    """Fires at a fixed rate of sim time (the hardware's publishing schedule)."""
+
+    def __init__(self, hz: float):
+        self.period = 1.0 / hz if hz > 0 else math.inf
+        self.next = 0.0
+
+    def due(self, t: float) -> bool:
+        if t + 1e-9 < self.next:
+            return False
+        # After a stall (a pause, a slow step) fire once, not a burst of missed ticks.
+        self.next = max(self.next + self.period, t + 0.5 * self.period)
+        return True
+
+
 class Emulator:
     def __init__(self, world: World, config: ControllerConfig | None = None):
         self.world = world

@@ -41,7 +41,7 @@ from packitin_msgs.srv import RenderImage, ResetScene, SetPump, SetSpeedFactor, 
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.controller import TrajectoryError
-from packitin_sim.emulator import ControllerConfig, Emulator
+from packitin_sim.emulator import ControllerConfig, Emulator, Rate
 from packitin_sim.mocap import MocapSystem, default_camera_positions
 from packitin_sim.render import render_png
 from packitin_sim.ros_util import (
@@ -60,20 +60,6 @@ from packitin_sim.world import Mismatch, SuctionLimits, World, WorldOptions
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      reliability=ReliabilityPolicy.RELIABLE)
 WORLD_FRAME = "world"
-
-
-class Rate:
-    """Fires at a fixed rate of sim time."""
-
-    def __init__(self, hz: float):
-        self.period = 1.0 / hz if hz > 0 else math.inf
-        self.next = 0.0
-
-    def due(self, t: float) -> bool:
-        if t + 1e-9 < self.next:
-            return False
-        self.next = max(self.next + self.period, t + 0.5 * self.period)
-        return True
 
 
 class HardwareNode(Node):

@@ -86,6 +86,10 @@ class NodeProcesses:
         path = self.log_dir / f"{name}.log"
         return path.read_text(errors="replace") if path.exists() else ""
 
+    def running(self) -> dict[str, int]:
+        """name -> pid of the processes started and not yet stopped."""
+        return {name: proc.pid for name, proc in self._procs.items()}
+
     def all_logs(self) -> str:
         """Every process log of this group, each under a header line."""
         return "\n".join(f"--- {path.stem} ---\n{path.read_text(errors='replace')}"

@@ -1,0 +1,183 @@
+"""Start and stop the PackItIn node graph: as separate processes, or in one process for tests.
+
+    graph.py [--params graph.yaml] [--record BAG_DIR]     # start everything, Ctrl-C stops it
+
+The graph is the hardware emulator, the estimator, the planner and the MPC (and, with
+--record, the recorder). Every node reads its package's YAML file; `graph.yaml`-style overrides
+are {node: {parameter: value}}. The graph is up when /plan_placement answers, the /pack_object
+action server exists and object estimates flow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ros_isolation  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    name: str           # the node's name (and the key of its overrides)
+    executable: str     # console script in the venv
+    params_file: Path   # the package's defaults
+    sim_time: bool      # runs on /clock
+
+
+NODES = (
+    NodeSpec("hardware", "packitin_hardware", REPO / "packitin_sim/config/hardware.yaml", False),
+    NodeSpec("estimator", "packitin_estimator",
+             REPO / "packitin_estimator/config/estimator.yaml", True),
+    NodeSpec("planner", "packitin_planner", REPO / "packitin_planner/config/planner.yaml", True),
+    NodeSpec("mpc", "packitin_mpc", REPO / "packitin_mpc/config/mpc.yaml", True),
+)
+
+
+def _literal(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_literal(v) for v in value) + "]"
+    return str(value)
+
+
+def node_argv(spec: NodeSpec, overrides: dict | None = None) -> list[str]:
+    argv = [str(Path(sys.executable).parent / spec.executable), "--ros-args",
+            "--params-file", str(spec.params_file)]
+    settings = dict(overrides or {})
+    if spec.sim_time:
+        settings.setdefault("use_sim_time", True)
+    for key, value in settings.items():
+        argv += ["-p", f"{key}:={_literal(value)}"]
+    return argv
+
+
+def start_processes(processes: ros_isolation.NodeProcesses, overrides: dict | None = None,
+                    record: Path | None = None) -> None:
+    """Start every node of the graph (and the recorder) as its own process."""
+    overrides = overrides or {}
+    unknown = set(overrides) - {spec.name for spec in NODES}
+    if unknown:
+        raise ValueError(f"overrides for unknown nodes {sorted(unknown)}; the graph has "
+                         f"{[spec.name for spec in NODES]}")
+    if record is not None:  # first, so that it sees everything from the start
+        processes.start("recorder", [sys.executable, str(REPO / "bringup_scripts/recorder.py"),
+                                     "--out", str(record)])
+    for spec in NODES:
+        processes.start(spec.name, node_argv(spec, overrides.get(spec.name)))
+
+
+def start_in_process(context, overrides: dict | None = None) -> list:
+    """The same nodes in this process (for tests): returns them; the caller spins them."""
+    from rclpy.parameter import Parameter
+
+    from packitin_estimator.estimator_node import EstimatorNode
+    from packitin_mpc.mpc_node import MpcNode
+    from packitin_planner.planner_node import PlannerNode
+    from packitin_sim.hardware_node import HardwareNode
+
+    overrides = overrides or {}
+    classes = {"hardware": HardwareNode, "estimator": EstimatorNode, "planner": PlannerNode,
+               "mpc": MpcNode}
+    nodes = []
+    for spec in NODES:
+        settings = dict(overrides.get(spec.name) or {})
+        if spec.sim_time:
+            settings.setdefault("use_sim_time", True)
+        parameters = [Parameter(k, value=v) for k, v in settings.items()]
+        nodes.append(classes[spec.name](context=context, parameter_overrides=parameters))
+    return nodes
+
+
+def wait_until_up(node, timeout: float = 60.0, spin=None, cancelled=lambda: False) -> None:
+    """Block until the planner, the MPC's action and the estimator are there.
+
+    spin: how to let node's callbacks run meanwhile (default rclpy.spin_once on node; pass a
+    sleep when an executor spins node elsewhere). cancelled() true: KeyboardInterrupt."""
+    import rclpy
+
+    from packitin_msgs.msg import ObjectStateArray
+    from packitin_msgs.srv import PlanPlacement
+
+    spin = spin or (lambda: rclpy.spin_once(node, timeout_sec=0.05))
+    estimates = []
+    subscription = node.create_subscription(ObjectStateArray, "/estimator/objects",
+                                            lambda m: estimates.append(1), 10)
+    planner = node.create_client(PlanPlacement, "/plan_placement")
+    # The action server is seen in the graph (its goal service), not through an ActionClient:
+    # an action client cannot be destroyed safely while another thread spins its node.
+    action_ready = lambda: any(name == "/pack_object/_action/send_goal"
+                               for name, _ in node.get_service_names_and_types())
+    deadline = time.monotonic() + timeout
+    try:
+        while not (planner.service_is_ready() and action_ready() and estimates):
+            if time.monotonic() > deadline:
+                missing = [what for what, ok in (
+                    ("/plan_placement", planner.service_is_ready()),
+                    ("/pack_object", action_ready()),
+                    ("/estimator/objects", bool(estimates))) if not ok]
+                raise TimeoutError(f"the graph did not come up within {timeout:.0f} s: "
+                                   f"no {', '.join(missing)}")
+            if cancelled():
+                raise KeyboardInterrupt
+            spin()
+    finally:
+        node.destroy_subscription(subscription)
+        node.destroy_client(planner)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description="Start the PackItIn graph; Ctrl-C stops it.")
+    parser.add_argument("--params", type=Path, help="YAML of {node: {parameter: value}}")
+    parser.add_argument("--record", type=Path, help="record every topic into this bag folder")
+    parser.add_argument("--logs", type=Path, default=Path("out/graph_logs"))
+    args = parser.parse_args()
+    overrides = {}
+    if args.params:
+        import yaml
+
+        try:
+            overrides = yaml.safe_load(args.params.read_text()) or {}
+        except (OSError, yaml.YAMLError) as error:
+            print(f"graph: cannot read {args.params}: {error}", file=sys.stderr)
+            return 2
+    domain = ros_isolation.isolate_this_process()
+    env = ros_isolation.isolated_ros_env(domain_id=domain)
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node("graph_bringup")
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    try:
+        with ros_isolation.NodeProcesses(env, args.logs) as processes:
+            try:
+                start_processes(processes, overrides, args.record)
+                wait_until_up(node, cancelled=lambda: bool(stop))
+            except (ValueError, TimeoutError) as error:
+                print(f"graph: {error} (logs in {args.logs})", file=sys.stderr)
+                return 1
+            except KeyboardInterrupt:
+                return 0
+            print(f"graph up in ROS_DOMAIN_ID={domain} (LOCALHOST); logs in {args.logs}; "
+                  f"Ctrl-C stops it")
+            while not stop:
+                time.sleep(0.2)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    raise SystemExit(main())

@@ -1,0 +1,86 @@
+"""The whole graph starts, answers and stops cleanly, as processes and in one process."""
+
+import os
+import signal
+import time
+
+import graph
+
+from packitin_msgs.srv import PlanPlacement
+
+
+def _process_groups_alive(pids) -> list[int]:
+    alive = []
+    for pid in pids:
+        try:
+            os.killpg(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    return alive
+
+
+def test_the_graph_of_processes_comes_up_plans_and_stops_without_orphans(process_graph):
+    graph.start_processes(process_graph.processes, {"hardware": {"scene_seed": 4}})
+    pids = list(process_graph.processes.running().values())
+    assert set(process_graph.processes.running()) == {"hardware", "estimator", "planner", "mpc"}
+    client_node = process_graph.local.create_node("graph_probe")
+    graph.wait_until_up(client_node, timeout=90.0, spin=lambda: time.sleep(0.05))
+    client = client_node.create_client(PlanPlacement, "/plan_placement")
+    response = process_graph.local.call(client, PlanPlacement.Request(num_samples=50), 60.0)
+    assert response.success, response.message
+    assert response.samples_evaluated == 50
+    process_graph.processes.stop_all(timeout=10.0)
+    deadline = time.monotonic() + 10
+    while _process_groups_alive(pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _process_groups_alive(pids), "a node (or a child of one) outlived the graph"
+
+
+def test_the_graph_in_one_process_comes_up_and_answers(in_process_graph):
+    nodes = graph.start_in_process(in_process_graph.context, {"hardware": {"scene_seed": 4}})
+    for node in nodes:
+        in_process_graph.add(node)
+    probe = in_process_graph.create_node("graph_probe")
+    graph.wait_until_up(probe, timeout=90.0, spin=lambda: time.sleep(0.05))
+    client = probe.create_client(PlanPlacement, "/plan_placement")
+    response = in_process_graph.call(client, PlanPlacement.Request(num_samples=50), 60.0)
+    assert response.success, response.message
+    services = {name for name, _ in probe.get_service_names_and_types()}
+    assert "/pack_object/_action/send_goal" in services  # the MPC's action server
+
+
+def test_overrides_for_a_node_the_graph_does_not_have_are_refused(process_graph):
+    try:
+        graph.start_processes(process_graph.processes, {"hardwear": {"scene_seed": 1}})
+    except ValueError as error:
+        assert "hardwear" in str(error)
+    else:
+        raise AssertionError("an unknown node name was accepted")
+    assert not process_graph.processes.running()
+
+
+def test_ctrl_c_stops_the_bringup_script(tmp_path):
+    import subprocess
+    import sys
+
+    import ros_isolation
+
+    script = os.path.join(os.path.dirname(graph.__file__), "graph.py")
+    proc = subprocess.Popen([sys.executable, script, "--logs", str(tmp_path / "logs")],
+                            env=ros_isolation.isolated_ros_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        line = ""
+        while "graph up" not in line:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, "the bringup script exited early"
+            assert time.monotonic() < deadline, "the graph did not come up"
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    logs = sorted(p.stem for p in (tmp_path / "logs").glob("*.log"))
+    assert logs == ["estimator", "hardware", "mpc", "planner"]

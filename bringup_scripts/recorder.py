@@ -374,20 +374,26 @@ def _message_class(msgtype: str):
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
-def subscription_qos(publisher_profiles):
-    """The QoS rosbag2 would pick for a recorder: the most compatible with every publisher."""
+def keep_last_qos(reliable: bool, latched: bool, depth: int):
+    """An rclpy keep-last profile: reliable or best effort, transient local or volatile."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    reliable = bool(publisher_profiles) and all(
-        p.reliability == ReliabilityPolicy.RELIABLE for p in publisher_profiles)
-    latched = bool(publisher_profiles) and all(
-        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publisher_profiles)
-    depth = max([10] + [int(p.depth) for p in publisher_profiles])
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
                     else DurabilityPolicy.VOLATILE))
+
+
+def subscription_qos(publisher_profiles):
+    """The QoS rosbag2 would pick for a recorder: the most compatible with every publisher."""
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    reliable = bool(publisher_profiles) and all(
+        p.reliability == ReliabilityPolicy.RELIABLE for p in publisher_profiles)
+    latched = bool(publisher_profiles) and all(
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publisher_profiles)
+    return keep_last_qos(reliable, latched, max([10] + [int(p.depth) for p in publisher_profiles]))
 
 
 class RecorderNode:

@@ -28,6 +28,7 @@ from recorder import (  # noqa: E402
     _message_class,
     bag_is_complete,
     is_latched,
+    keep_last_qos,
     make_typestore,
     recover_bag,
 )
@@ -76,16 +77,9 @@ def read_messages(bag: Path | str):
 
 
 def publisher_qos(offered):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    latched = is_latched(offered)
+    """The recorded publishers' QoS (rosbags profiles) as one rclpy profile to replay with."""
     reliable = not offered or all(q.reliability == QosReliability.RELIABLE for q in offered)
-    depth = max([10] + [int(q.depth) for q in offered])
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
-                    else DurabilityPolicy.VOLATILE))
+    return keep_last_qos(reliable, is_latched(offered), max([10] + [int(q.depth) for q in offered]))
 
 
 class Player:

@@ -19,6 +19,7 @@ from packitin_mpc.costs import Weights, load_weights
 from packitin_mpc.ilqr import ILQR, IterationStats
 from packitin_mpc.task import DONE, FINE_TUNE, PackingTask, StageThresholds
 from packitin_sim import panda
+from packitin_sim.emulator import PUMP_DETACHED
 from packitin_sim.scene import Scene
 from packitin_sim.world import World, nominal_options
 
@@ -181,7 +182,7 @@ class ClosedLoop:
             for _ in range(steps):
                 e.step()
                 forces.append(float(np.linalg.norm(e.external_force)))
-                if e.force_stopped or e.pump.state == 3:
+                if e.force_stopped or e.pump.state == PUMP_DETACHED:
                     break
             plan = new_plan
             e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))
@@ -192,10 +193,10 @@ class ClosedLoop:
                 reached = e.time - start
                 if stop_at_fine_tune:
                     break
-            if plan.stage == DONE or e.force_stopped or e.pump.state == 3:
+            if plan.stage == DONE or e.force_stopped or e.pump.state == PUMP_DETACHED:
                 break
         held = self.mpc.held_position(self.mpc.full_state(self.measure()))
-        outcome = ("force" if e.force_stopped else "detached" if e.pump.state == 3
+        outcome = ("force" if e.force_stopped else "detached" if e.pump.state == PUMP_DETACHED
                    else "success" if reached is not None else "timeout")
         return EpisodeResult(outcome, self.mpc.task.stage, e.time - start,
                              self.mpc.task.distance(held), reached,

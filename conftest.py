@@ -31,6 +31,8 @@ import rclpy  # noqa: E402
 from rclpy._rclpy_pybind11 import RCLError  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 
+from packitin_sim.ros_util import call_service  # noqa: E402
+
 
 class InProcessGraph:
     """Nodes sharing one private context, spun by a MultiThreadedExecutor in a thread."""
@@ -39,6 +41,7 @@ class InProcessGraph:
         self.context = context
         self.executor = MultiThreadedExecutor(num_threads=4, context=context)
         self._nodes = []
+        self.spin_error: Exception | None = None
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
@@ -47,9 +50,13 @@ class InProcessGraph:
             self.executor.spin()
         except (rclpy.executors.ExternalShutdownException, rclpy.executors.ShutdownException):
             pass
-        except RCLError:  # the context was shut down between two waits: the normal way out
+        except RCLError as error:  # the context was shut down between two waits: normal
             if self.context.ok():
+                self.spin_error = error
                 raise
+        except Exception as error:
+            self.spin_error = error  # reported by wait_for: a dead executor delivers nothing
+            raise
 
     def add(self, node):
         self._nodes.append(node)
@@ -63,17 +70,23 @@ class InProcessGraph:
         """Poll predicate until it holds; fail the test with `what` after timeout seconds."""
         deadline = time.monotonic() + timeout
         while not predicate():
+            if self.spin_error is not None:
+                pytest.fail(f"the executor thread died: {self.spin_error!r}")
             if time.monotonic() > deadline:
                 pytest.fail(f"timed out after {timeout:.1f} s waiting for {what}")
             time.sleep(0.02)
 
+    def _sleep_while_spinning(self) -> None:
+        if self.spin_error is not None:
+            pytest.fail(f"the executor thread died: {self.spin_error!r}")
+        time.sleep(0.02)
+
     def call(self, client, request, timeout: float = 10.0):
         """Call a service from the test thread; the executor thread delivers the response."""
-        if not client.wait_for_service(timeout_sec=timeout):
-            pytest.fail(f"service {client.srv_name} did not appear within {timeout:.1f} s")
-        future = client.call_async(request)
-        self.wait_for(future.done, timeout, f"a response from {client.srv_name}")
-        return future.result()
+        try:
+            return call_service(client, request, timeout, spin=self._sleep_while_spinning)
+        except TimeoutError as error:
+            pytest.fail(str(error))
 
     def close(self) -> None:
         # Stop spinning first (shutting the context down ends spin()), so that no callback

@@ -97,23 +97,26 @@ def start_in_process(context, overrides: dict | None = None) -> list:
     return nodes
 
 
-def wait_until_up(node, timeout: float = 60.0, spin=None, cancelled=lambda: False) -> None:
+def wait_until_up(context=None, timeout: float = 60.0, cancelled=lambda: False) -> None:
     """Block until the planner, the MPC's action and the estimator are there.
 
-    spin: how to let node's callbacks run meanwhile (default rclpy.spin_once on node; pass a
-    sleep when an executor spins node elsewhere). cancelled() true: KeyboardInterrupt."""
+    Watches from a node and executor of its own, destroyed afterwards: destroying a
+    subscription or client of a node that another thread spins kills that executor
+    (InvalidHandle in its wait set). cancelled() true: KeyboardInterrupt."""
     import rclpy
+    from rclpy.executors import SingleThreadedExecutor
 
     from packitin_msgs.msg import ObjectStateArray
     from packitin_msgs.srv import PlanPlacement
 
-    spin = spin or (lambda: rclpy.spin_once(node, timeout_sec=0.05))
+    node = rclpy.create_node("graph_watch", context=context)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
     estimates = []
-    subscription = node.create_subscription(ObjectStateArray, "/estimator/objects",
-                                            lambda m: estimates.append(1), 10)
+    node.create_subscription(ObjectStateArray, "/estimator/objects",
+                             lambda m: estimates.append(1), 10)
     planner = node.create_client(PlanPlacement, "/plan_placement")
-    # The action server is seen in the graph (its goal service), not through an ActionClient:
-    # an action client cannot be destroyed safely while another thread spins its node.
+    # The action server is seen in the graph (its goal service): no ActionClient needed.
     action_ready = lambda: any(name == "/pack_object/_action/send_goal"
                                for name, _ in node.get_service_names_and_types())
     deadline = time.monotonic() + timeout
@@ -128,10 +131,10 @@ def wait_until_up(node, timeout: float = 60.0, spin=None, cancelled=lambda: Fals
                                    f"no {', '.join(missing)}")
             if cancelled():
                 raise KeyboardInterrupt
-            spin()
+            executor.spin_once(timeout_sec=0.05)
     finally:
-        node.destroy_subscription(subscription)
-        node.destroy_client(planner)
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
 
 
 def main() -> int:
@@ -162,7 +165,7 @@ def main() -> int:
         with ros_isolation.NodeProcesses(env, args.logs) as processes:
             try:
                 start_processes(processes, overrides, args.record)
-                wait_until_up(node, cancelled=lambda: bool(stop))
+                wait_until_up(node.context, cancelled=lambda: bool(stop))
             except (ValueError, TimeoutError) as error:
                 print(f"graph: {error} (logs in {args.logs})", file=sys.stderr)
                 return 1

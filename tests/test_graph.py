@@ -24,8 +24,8 @@ def test_the_graph_of_processes_comes_up_plans_and_stops_without_orphans(process
     graph.start_processes(process_graph.processes, {"hardware": {"scene_seed": 4}})
     pids = list(process_graph.processes.running().values())
     assert set(process_graph.processes.running()) == {"hardware", "estimator", "planner", "mpc"}
+    graph.wait_until_up(process_graph.local.context, timeout=90.0)
     client_node = process_graph.local.create_node("graph_probe")
-    graph.wait_until_up(client_node, timeout=90.0, spin=lambda: time.sleep(0.05))
     client = client_node.create_client(PlanPlacement, "/plan_placement")
     response = process_graph.local.call(client, PlanPlacement.Request(num_samples=50), 60.0)
     assert response.success, response.message
@@ -41,8 +41,8 @@ def test_the_graph_in_one_process_comes_up_and_answers(in_process_graph):
     nodes = graph.start_in_process(in_process_graph.context, {"hardware": {"scene_seed": 4}})
     for node in nodes:
         in_process_graph.add(node)
+    graph.wait_until_up(in_process_graph.context, timeout=90.0)
     probe = in_process_graph.create_node("graph_probe")
-    graph.wait_until_up(probe, timeout=90.0, spin=lambda: time.sleep(0.05))
     client = probe.create_client(PlanPlacement, "/plan_placement")
     response = in_process_graph.call(client, PlanPlacement.Request(num_samples=50), 60.0)
     assert response.success, response.message

@@ -137,7 +137,16 @@ def test_pause_and_step(hardware):
     refused = probe.call(SetSpeedFactor, "/hardware/set_speed_factor",
                          SetSpeedFactor.Request(speed_factor=-1.0))
     assert not refused.success and ">= 0" in refused.message
+    # /clock messages published before the pause may still be on their way: wait for time to
+    # settle (it never does unless paused), then check that it stands still.
+    deadline = time.monotonic() + 10.0
     t0 = probe.sim_time()
+    while True:
+        time.sleep(0.2)
+        if probe.sim_time() == t0:
+            break
+        assert time.monotonic() < deadline, "sim time kept advancing after the pause"
+        t0 = probe.sim_time()
     time.sleep(0.5)
     assert probe.sim_time() - t0 < 1e-6  # paused: time stands still
     stepped = probe.call(StepSimulation, "/hardware/step", StepSimulation.Request(steps=250))

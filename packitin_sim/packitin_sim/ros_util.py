@@ -33,6 +33,20 @@ def declare(node: Node, name: str, default, description: str, *, read_only: bool
     return value
 
 
+def declare_pose_topics(node: Node, bodies_description: str) -> tuple[str, list[str]]:
+    """The per-body PoseStamped inputs as natnet_ros2 and vrpn_mocap publish them:
+    (`pose_topics.format`, `pose_topics.bodies`). The bodies are read-only and declared by type
+    (an empty list default would be taken for a byte array): unset or [''] means none."""
+    from rclpy.parameter import Parameter
+
+    fmt = declare(node, "pose_topics.format", "/{body}/pose", "topic of a body's PoseStamped "
+                  "({body} = its name); vrpn: /vrpn_mocap/{body}/pose")
+    bodies = node.declare_parameter("pose_topics.bodies", Parameter.Type.STRING_ARRAY,
+                                    ParameterDescriptor(read_only=True,
+                                                        description=bodies_description))
+    return fmt, [b for b in (bodies.value or []) if b]
+
+
 def to_time(seconds: float) -> Time:
     nanoseconds = int(round(seconds * 1e9))
     return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
@@ -98,6 +112,28 @@ def scene_description(scene, source_file: str = ""):
     msg.objects = [object_description(scene.spec(p.name), p.pos, p.quat)
                    for p in scene.placed_objects]
     return msg
+
+
+def call_service(client, request, timeout: float = 30.0, spin=None):
+    """Wait for the service, call it and wait for the answer; TimeoutError after timeout s.
+
+    spin: how to let the client's node run meanwhile (default: sleep, for a node that an
+    executor spins in another thread)."""
+    import time
+
+    spin = spin or (lambda: time.sleep(0.02))
+    deadline = time.monotonic() + timeout
+    while not client.service_is_ready():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"service {client.srv_name} did not appear within {timeout:.0f} s")
+        spin()
+    future = client.call_async(request)
+    while not future.done():
+        if time.monotonic() > deadline:
+            client.remove_pending_request(future)
+            raise TimeoutError(f"no answer from {client.srv_name} within {timeout:.0f} s")
+        spin()
+    return future.result()
 
 
 def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> None:

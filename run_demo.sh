@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The main job: bootstraps .venv on first use, then runs the graph (arguments pass through).
-# Until the packing demo lands this starts the hardware node on a generated scene and renders it.
+# The main job: bootstraps .venv on first use, then runs the packing demo
+# (bringup_scripts/demo.py; arguments pass through, e.g. --seed 3 --out out/demo).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/bringup_scripts/env.sh"
-exec "$repo/.venv/bin/python" "$repo/bringup_scripts/show_scene.py" "$@"
+exec "$repo/.venv/bin/python" "$repo/bringup_scripts/demo.py" "$@"

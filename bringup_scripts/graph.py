@@ -61,16 +61,19 @@ def node_argv(spec: NodeSpec, overrides: dict | None = None) -> list[str]:
 
 
 def start_processes(processes: ros_isolation.NodeProcesses, overrides: dict | None = None,
-                    record: Path | None = None) -> None:
-    """Start every node of the graph (and the recorder) as its own process."""
+                    record: Path | None = None, custom_data: dict | None = None) -> None:
+    """Start every node of the graph (and the recorder) as its own process.
+
+    custom_data: the bag's metadata custom_data entries (run id, scene, seed, method)."""
     overrides = overrides or {}
     unknown = set(overrides) - {spec.name for spec in NODES}
     if unknown:
         raise ValueError(f"overrides for unknown nodes {sorted(unknown)}; the graph has "
                          f"{[spec.name for spec in NODES]}")
     if record is not None:  # first, so that it sees everything from the start
+        custom = [f"{key}={value}" for key, value in (custom_data or {}).items()]
         processes.start("recorder", [sys.executable, str(REPO / "bringup_scripts/recorder.py"),
-                                     "--out", str(record)])
+                                     "--out", str(record), "--custom", *custom])
     for spec in NODES:
         processes.start(spec.name, node_argv(spec, overrides.get(spec.name)))
 

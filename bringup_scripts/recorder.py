@@ -393,7 +393,10 @@ def subscription_qos(publisher_profiles):
         p.reliability == ReliabilityPolicy.RELIABLE for p in publisher_profiles)
     latched = bool(publisher_profiles) and all(
         p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publisher_profiles)
-    return keep_last_qos(reliable, latched, max([10] + [int(p.depth) for p in publisher_profiles]))
+    # A deep queue rides out the moments the recorder is starved of CPU (rosbag2 keeps the
+    # publishers' depth; a Python recorder needs more slack at 500 Hz).
+    depth = max([1 if latched else 200] + [int(p.depth) for p in publisher_profiles])
+    return keep_last_qos(reliable, latched, depth)
 
 
 class RecorderNode:

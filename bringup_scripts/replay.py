@@ -12,7 +12,10 @@
   every 10 ms of wall time while waiting).
 - A bag whose recorder was killed (no footer, provisional metadata.yaml, or no metadata.yaml)
   is first rewritten by recorder.recover_bag into <bag>_recovered (up to its last flushed chunk).
-- --offline prints a summary (topics, counts, duration, custom_data) without ROS.
+- --offline prints a summary (topics, counts, duration, custom_data) and, for a bag of a
+  packing run, its outcome and the paper's metrics recomputed from the recorded messages
+  (bag_analysis.run_metrics), without ROS; with --render DIR it also writes the run's
+  before/after renders and MP4 there.
 """
 
 from __future__ import annotations
@@ -149,20 +152,42 @@ def print_summary(info: dict) -> None:
         print(f"  {topic}  [{t['type']}]  {t['count']}{latched}")
 
 
+def _offline_analysis(bag: Path, render: Path | None) -> int:
+    import json
+
+    import bag_analysis
+
+    try:
+        timeline = bag_analysis.read_timeline(bag)
+    except ValueError:
+        if render:
+            print(f"replay: {bag} holds no packing run to render", file=sys.stderr)
+            return 1
+        return 0  # a bag of something else: the summary is all there is
+    print("run: " + json.dumps(bag_analysis.run_metrics(timeline)))
+    if render:
+        for label, path in bag_analysis.render_run(bag, render, progress=True).items():
+            print(f"{label}: {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("bag")
     parser.add_argument("--rate", type=float, default=1.0)
     parser.add_argument("--clock", action="store_true", help="publish /clock from bag time")
     parser.add_argument("--loop", action="store_true")
-    parser.add_argument("--offline", action="store_true", help="print a summary, no ROS")
+    parser.add_argument("--offline", action="store_true",
+                        help="print a summary and the run's metrics, no ROS")
+    parser.add_argument("--render", type=Path, metavar="DIR",
+                        help="with --offline: write the run's renders and MP4 into DIR")
     parser.add_argument("--hold", type=float, default=0.0,
                         help="seconds to keep publishing latched topics after playback")
     args = parser.parse_args(argv)
 
     if args.offline:
         print_summary(summary(args.bag))
-        return 0
+        return _offline_analysis(args.bag, args.render)
 
     import threading
 

@@ -1,0 +1,16 @@
+# Simulation profiles for the demo and the benchmark: {profile: {node: {parameter: value}}},
+# laid over each node's own YAML. Parameter names are the nodes' (`ros2 param list`).
+ideal:  # the paper's simulation: rigid pump, every object seen exactly, no model mismatch
+  hardware:
+    held_mode: rigid
+    mocap.occlusion: false
+    mismatch.enabled: false
+    safety.force_limit: 0.0
+realistic:  # what the paper's hardware had and its simulation did not (its Table I)
+  hardware:
+    held_mode: suction          # lets go beyond 40 N pull-off or 2 Nm about the tip
+    mocap.occlusion: true       # the arm and the held object hide objects from the cameras
+    mocap.position_noise: 0.001  # m, OptiTrack-like
+    mocap.rotation_noise: 0.005  # rad
+    mismatch.enabled: true      # emulated masses and frictions off the models' by up to 20 %
+    safety.force_limit: 40.0    # N at the end effector stops the robot (a force failure)

@@ -1,0 +1,238 @@
+"""Packing trials against a running graph: reset the scene, plan, pack, measure.
+
+TrialRunner is one rclpy node with its own executor thread. It talks to the graph only through
+its public interfaces (/hardware/reset, /plan_placement, the /pack_object action), and measures
+the paper's metrics while a goal runs from /ground_truth/objects and /estimator/objects. Used by
+demo.py and run_benchmark.py.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import yaml
+from trial_metrics import OUTCOMES, FailureMetrics
+
+PROFILES_FILE = Path(__file__).resolve().parent / "config" / "profiles.yaml"
+METHODS = ("packitin", "uninformed_physics", "uninformed_pose")
+
+
+class TrialError(RuntimeError):
+    """The graph did not do its part (no answer, a refused plan or goal): one readable line."""
+
+
+def load_profiles(path: Path = PROFILES_FILE) -> dict:
+    return yaml.safe_load(Path(path).read_text())
+
+
+def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | None = None,
+                    profiles: dict | None = None) -> dict:
+    """{node: {parameter: value}} for a profile and a method, over the nodes' own YAML."""
+    profiles = profiles or load_profiles()
+    if profile not in profiles:
+        raise ValueError(f"unknown profile {profile!r}; known: {sorted(profiles)}")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
+    overrides = {node: dict(values) for node, values in profiles[profile].items()}
+    if method == "uninformed_physics":
+        overrides.setdefault("mpc", {})["uninformed_physics"] = True
+    if lockstep:
+        overrides.setdefault("hardware", {})["mode"] = "lockstep"
+    for node, values in (extra or {}).items():
+        overrides.setdefault(node, {}).update(values)
+    return overrides
+
+
+def plan_strategy(method: str) -> int:
+    from packitin_msgs.srv import PlanPlacement
+
+    return (PlanPlacement.Request.STRATEGY_RANDOM if method == "uninformed_pose"
+            else PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED)
+
+
+@dataclass
+class TrialResult:
+    seed: int
+    method: str
+    outcome: str                  # success, timeout, force_failure, object_detached, aborted, ...
+    message: str
+    execution_time: float         # s of sim time
+    final_distance: float         # m, held object to the pack pose at the end
+    mean_ee_force: float          # N
+    m_pos: float | None
+    m_rot: float | None
+    m_per: float | None
+    plan_cost: float
+    collision_objects: list[str]
+    planning_time: float          # s, wall
+    wall_time: float              # s, the goal from send to result
+    pack_pose: list[float] = field(default_factory=list)  # x, y, z, qw, qx, qy, qz
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class TrialRunner:
+    def __init__(self, context=None, name: str = "packitin_trial"):
+        import rclpy
+        from rclpy.action import ActionClient
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        from packitin_msgs.action import PackObject
+        from packitin_msgs.msg import ObjectStateArray, SceneDescription
+        from packitin_msgs.srv import PlanPlacement, ResetScene
+
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.node = rclpy.create_node(name, context=context)
+        self.executor = SingleThreadedExecutor(context=self.node.context)
+        self.executor.add_node(self.node)
+        self._lock = threading.Lock()
+        self.scene = None
+        self._metrics: FailureMetrics | None = None
+        n = self.node
+        n.create_subscription(SceneDescription, "/scene", self._on_scene, latched)
+        n.create_subscription(ObjectStateArray, "/ground_truth/objects", self._on_truth, 10)
+        n.create_subscription(ObjectStateArray, "/estimator/objects", self._on_estimate, 10)
+        self.planner = n.create_client(PlanPlacement, "/plan_placement")
+        self.reset_client = n.create_client(ResetScene, "/hardware/reset")
+        self.action = ActionClient(n, PackObject, "/pack_object")
+        self._estimates_since_reset = 0
+        self._thread = threading.Thread(target=self._spin, name="trial_spin", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            self.executor.spin()
+        except (ExternalShutdownException, Exception):  # noqa: BLE001 - shutting down
+            pass
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2.0)
+        self._thread.join(timeout=3.0)
+        self.node.destroy_node()
+
+    # ---- inputs ----------------------------------------------------------------------------
+    @staticmethod
+    def _poses(msg):
+        from packitin_sim.scene_msg import poses_from_states
+
+        return poses_from_states(msg)
+
+    def _on_scene(self, msg) -> None:
+        with self._lock:
+            self.scene = msg
+
+    def _on_truth(self, msg) -> None:
+        with self._lock:
+            if self._metrics is not None:
+                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                self._metrics.add_truth(stamp, self._poses(msg))
+
+    def _on_estimate(self, msg) -> None:
+        with self._lock:
+            self._estimates_since_reset += 1
+            if self._metrics is not None:
+                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                predicted = {s.name for s in msg.objects if s.source == s.SOURCE_PREDICTED}
+                self._metrics.add_estimate(stamp, self._poses(msg), predicted)
+
+    # ---- steps -----------------------------------------------------------------------------
+    def _wait(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise TrialError(f"no {what} within {timeout:.0f} s")
+            time.sleep(0.02)
+
+    def _call(self, client, request, timeout: float):
+        from packitin_sim.ros_util import call_service
+
+        try:
+            return call_service(client, request, timeout)
+        except TimeoutError as error:
+            raise TrialError(str(error)) from None
+
+    def reset(self, seed: int, timeout: float = 60.0):
+        """The hardware on generated scene `seed`, and the estimator tracking it."""
+        from packitin_msgs.srv import ResetScene
+
+        response = self._call(self.reset_client, ResetScene.Request(seed=int(seed)), timeout)
+        if not response.success:
+            raise TrialError(f"reset to scene {seed} refused: {response.message}")
+        self._wait(lambda: self.scene is not None and self.scene.seed == seed, timeout,
+                   f"/scene for seed {seed}")
+        with self._lock:
+            self._estimates_since_reset = 0
+        self._wait(lambda: self._estimates_since_reset >= 5, timeout, "object estimates")
+        return self.scene
+
+    def plan(self, method: str, seed: int, timeout: float = 120.0):
+        from packitin_msgs.srv import PlanPlacement
+
+        request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed))
+        response = self._call(self.planner, request, timeout)
+        if not response.success:
+            raise TrialError(f"/plan_placement refused: {response.message}")
+        return response
+
+    def pack(self, plan, time_limit: float = 20.0, timeout: float = 600.0, feedback=None):
+        """Run the /pack_object goal for a plan; (result, metrics summary, wall seconds)."""
+        from packitin_msgs.action import PackObject
+
+        if not self.action.wait_for_server(timeout_sec=timeout):
+            raise TrialError("no /pack_object action server")
+        goal = PackObject.Goal(pack_pose=plan.pack_pose,
+                               collision_objects=list(plan.collision_objects),
+                               time_limit=float(time_limit))
+        scene = self.scene
+        with self._lock:
+            self._metrics = FailureMetrics(held=scene.object_to_pack.name,
+                                           objects=[o.name for o in scene.objects])
+        started = time.monotonic()
+        try:
+            sent = self.action.send_goal_async(
+                goal, feedback_callback=(lambda m: feedback(m.feedback)) if feedback else None)
+            self._wait(sent.done, 30.0, "answer to the /pack_object goal")
+            handle = sent.result()
+            if not handle.accepted:
+                raise TrialError("the /pack_object goal was rejected (see /mpc/status)")
+            result_future = handle.get_result_async()
+            deadline = time.monotonic() + timeout
+            while not result_future.done():
+                if time.monotonic() > deadline:
+                    handle.cancel_goal_async()
+                    raise TrialError(f"no /pack_object result within {timeout:.0f} s of wall "
+                                     "time")
+                time.sleep(0.05)
+            result = result_future.result().result
+        finally:
+            with self._lock:
+                metrics, self._metrics = self._metrics, None
+        return result, metrics.summary(), time.monotonic() - started
+
+    def run(self, seed: int, method: str, reset: bool = True, time_limit: float = 20.0,
+            timeout: float = 600.0, feedback=None, plan=None) -> TrialResult:
+        """One trial on scene `seed` (reset to it first unless reset=False); plan given: used."""
+        if reset:
+            self.reset(seed)
+        plan = plan or self.plan(method, seed)
+        result, metrics, wall = self.pack(plan, time_limit, timeout, feedback)
+        p, o = plan.pack_pose.pose.position, plan.pack_pose.pose.orientation
+        finite = lambda v: float(v) if math.isfinite(v) else None  # noqa: E731
+        return TrialResult(
+            seed=int(seed), method=method, outcome=OUTCOMES.get(result.outcome, "unknown"),
+            message=result.message, execution_time=float(result.execution_time),
+            final_distance=float(result.final_distance), mean_ee_force=finite(
+                result.mean_ee_force), m_pos=metrics["m_pos"], m_rot=metrics["m_rot"],
+            m_per=metrics["m_per"], plan_cost=float(plan.cost),
+            collision_objects=list(plan.collision_objects),
+            planning_time=float(plan.planning_time), wall_time=wall,
+            pack_pose=[p.x, p.y, p.z, o.w, o.x, o.y, o.z])

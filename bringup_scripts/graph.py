@@ -100,8 +100,12 @@ def start_in_process(context, overrides: dict | None = None) -> list:
     return nodes
 
 
-def wait_until_up(context=None, timeout: float = 60.0, cancelled=lambda: False) -> None:
+def wait_until_up(context=None, timeout: float = 60.0, cancelled=lambda: False,
+                  estimates: bool = True) -> None:
     """Block until the planner, the MPC's action and the estimator are there.
+
+    estimates=False: do not wait for object estimates to flow (in lockstep mode sim time, and
+    with it the estimator, stands still until someone steps the hardware or commands the arm).
 
     Watches from a node and executor of its own, destroyed afterwards: destroying a
     subscription or client of a node that another thread spins kills that executor
@@ -115,21 +119,21 @@ def wait_until_up(context=None, timeout: float = 60.0, cancelled=lambda: False) 
     node = rclpy.create_node("graph_watch", context=context)
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
-    estimates = []
+    received = [] if estimates else [None]
     node.create_subscription(ObjectStateArray, "/estimator/objects",
-                             lambda m: estimates.append(1), 10)
+                             lambda m: received.append(1), 10)
     planner = node.create_client(PlanPlacement, "/plan_placement")
     # The action server is seen in the graph (its goal service): no ActionClient needed.
     action_ready = lambda: any(name == "/pack_object/_action/send_goal"
                                for name, _ in node.get_service_names_and_types())
     deadline = time.monotonic() + timeout
     try:
-        while not (planner.service_is_ready() and action_ready() and estimates):
+        while not (planner.service_is_ready() and action_ready() and received):
             if time.monotonic() > deadline:
                 missing = [what for what, ok in (
                     ("/plan_placement", planner.service_is_ready()),
                     ("/pack_object", action_ready()),
-                    ("/estimator/objects", bool(estimates))) if not ok]
+                    ("/estimator/objects", bool(received))) if not ok]
                 raise TimeoutError(f"the graph did not come up within {timeout:.0f} s: "
                                    f"no {', '.join(missing)}")
             if cancelled():

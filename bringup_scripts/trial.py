@@ -77,7 +77,13 @@ class TrialResult:
 
 
 class TrialRunner:
-    def __init__(self, context=None, name: str = "packitin_trial"):
+    """lockstep: the hardware runs in lockstep mode, where physics only advances with the MPC's
+    commands; after a reset the runner then steps it itself (SETTLE_STEPS) so that the scene
+    settles and the estimator, on sim time, publishes its first states."""
+
+    SETTLE_STEPS = 500  # 0.5 s at the hardware's 1 ms step
+
+    def __init__(self, context=None, name: str = "packitin_trial", lockstep: bool = False):
         import rclpy
         from rclpy.action import ActionClient
         from rclpy.executors import SingleThreadedExecutor
@@ -85,7 +91,9 @@ class TrialRunner:
 
         from packitin_msgs.action import PackObject
         from packitin_msgs.msg import ObjectStateArray, SceneDescription
-        from packitin_msgs.srv import PlanPlacement, ResetScene
+        from std_srvs.srv import SetBool
+
+        from packitin_msgs.srv import PlanPlacement, ResetScene, StepSimulation
 
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)
@@ -101,6 +109,9 @@ class TrialRunner:
         n.create_subscription(ObjectStateArray, "/estimator/objects", self._on_estimate, 10)
         self.planner = n.create_client(PlanPlacement, "/plan_placement")
         self.reset_client = n.create_client(ResetScene, "/hardware/reset")
+        self.lockstep = lockstep
+        self.pause_client = n.create_client(SetBool, "/hardware/pause")
+        self.step_client = n.create_client(StepSimulation, "/hardware/step")
         self.action = ActionClient(n, PackObject, "/pack_object")
         self._estimates_since_reset = 0
         self._thread = threading.Thread(target=self._spin, name="trial_spin", daemon=True)
@@ -164,15 +175,56 @@ class TrialRunner:
         """The hardware on generated scene `seed`, and the estimator tracking it."""
         from packitin_msgs.srv import ResetScene
 
-        response = self._call(self.reset_client, ResetScene.Request(seed=int(seed)), timeout)
+        return self._reset(ResetScene.Request(seed=int(seed)),
+                           lambda m: m.seed == seed and not m.source_file, timeout)
+
+    def reset_to_file(self, path: Path | str, timeout: float = 60.0):
+        """The hardware on a saved scene, and the estimator tracking it."""
+        from packitin_msgs.srv import ResetScene
+
+        path = str(path)
+        return self._reset(ResetScene.Request(scene_file=path),
+                           lambda m: m.source_file == path, timeout)
+
+    def _reset(self, request, is_new_scene, timeout: float):
+        with self._lock:
+            self.scene = None
+        response = self._call(self.reset_client, request, timeout)
         if not response.success:
-            raise TrialError(f"reset to scene {seed} refused: {response.message}")
-        self._wait(lambda: self.scene is not None and self.scene.seed == seed, timeout,
-                   f"/scene for seed {seed}")
+            raise TrialError(f"scene reset refused: {response.message}")
+        self._wait(lambda: self.scene is not None and is_new_scene(self.scene), timeout,
+                   "/scene of the new scene")
         with self._lock:
             self._estimates_since_reset = 0
-        self._wait(lambda: self._estimates_since_reset >= 5, timeout, "object estimates")
-        return self.scene
+        if not self.lockstep:
+            self._wait(lambda: self._estimates_since_reset >= 3, timeout, "object estimates")
+            return self.scene
+        # Physics advances only now: the sim-time nodes must already hear /clock, or their
+        # timers never see the settling time pass.
+        self._wait(lambda: {"estimator", "mpc", "planner"} <= {
+            i.node_name for i in self.node.get_subscriptions_info_by_topic("/clock")},
+            timeout, "the graph's subscriptions to /clock")
+        for _ in range(3):  # discovery may still be under way: settle again if nothing came
+            self.step(self.SETTLE_STEPS, timeout)
+            try:
+                self._wait(lambda: self._estimates_since_reset >= 3, 10.0, "object estimates")
+                return self.scene
+            except TrialError:
+                continue
+        raise TrialError("no object estimates after settling the new scene three times")
+
+    def step(self, steps: int, timeout: float = 60.0) -> None:
+        """Advance the hardware's physics by `steps` steps (paused meanwhile)."""
+        from std_srvs.srv import SetBool
+
+        from packitin_msgs.srv import StepSimulation
+
+        for request, client in ((SetBool.Request(data=True), self.pause_client),
+                                (StepSimulation.Request(steps=int(steps)), self.step_client),
+                                (SetBool.Request(data=False), self.pause_client)):
+            response = self._call(client, request, timeout)
+            if not response.success:
+                raise TrialError(f"{client.srv_name} refused: {response.message}")
 
     def plan(self, method: str, seed: int, timeout: float = 120.0):
         from packitin_msgs.srv import PlanPlacement

@@ -200,8 +200,12 @@ class HardwareNode(Node):
             cameras = default_camera_positions(np.asarray(scene.container.pos))
         tracked = [*world.object_names, world.held_name]
         occluders = [*world.robot_body_names, world.held_name]
+        # Sim time goes on across scenes: /clock never jumps back, which would stall every
+        # sim-time timer in the graph until time caught up again.
+        previous_time = self.emulator.time if getattr(self, "emulator", None) else 0.0
         self.scene, self.scene_source = scene, source_file
         self.world, self.emulator = world, Emulator(world, config)
+        world.data.time = previous_time
         self.mocap = MocapSystem(world.model, tracked, occluders, cameras.reshape(-1, 3),
                                  float(prm["position_noise"]), float(prm["rotation_noise"]),
                                  bool(prm["occlusion"]), int(prm["mocap_seed"]))
@@ -209,7 +213,7 @@ class HardwareNode(Node):
             "joint_state_rate", "clock_rate", "wrench_rate", "mocap_rate", "ground_truth_rate",
             "status_rate")}
         self.frame_number = 0
-        self.last_command_stamp = 0.0
+        self.last_command_stamp = previous_time
         self._prepare_messages()
 
     def _publish_scene(self) -> None:

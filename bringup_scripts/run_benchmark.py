@@ -1,0 +1,377 @@
+#!/usr/bin/env python3
+"""The paper's simulation experiment through the real node graph: PackItIn and its baselines.
+
+    run_benchmark.py [--scenes 100] [--seed 0] [--methods packitin uninformed_physics
+                     uninformed_pose] [--profile ideal|realistic] [--workers 1] [--out DIR]
+                     [--bags] [--mode lockstep|realtime] [--time-limit 20] [--params YAML]
+
+The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
+skipped) and saved into DIR/scenes, so every method packs exactly the same scenes. Each worker
+runs the whole graph as processes in a ROS domain of its own, one graph per method (the
+Uninformed Physics MPC is chosen at start-up), and resets the hardware to each of its scenes
+in turn; trial i goes to worker i mod --workers, in a fixed order, so that a seed and a worker
+count give the same trials. Exit conditions are the paper's: success when the carton reaches
+the container base (stage FINE-TUNE), timeout after --time-limit s of execution, force
+failure, object detached.
+
+Writes DIR/results.json (per trial, and per method under methods.<name>), DIR/results.md (our
+table beside the paper's), DIR/failure_metrics.png (box plots of M_pos, M_rot and M_per for
+successful and failed trials, like the paper's failure-mode figure) and with --bags a bag per
+trial in DIR/bags. Ends with one JSON line: the success count of each method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ros_isolation  # noqa: E402
+
+FAILURES = ("timeout", "force_failure", "object_detached", "aborted", "error")
+METRICS = ("execution_time", "final_distance", "mean_ee_force", "m_pos", "m_rot", "m_per",
+           "planning_time")
+LABELS = {"packitin": "PackItIn", "uninformed_physics": "Uninf. Physics",
+          "uninformed_pose": "Uninf. Pose"}
+# The paper's results: success, exec time (s), distance (cm), force (N), as mean and std.
+PAPER_SIMULATION = {  # Table II, 100 simulated scenes
+    "packitin": ("93 / 100", (8.1, 5.0), (2.0, 1.3), (0.35, 0.08)),
+    "uninformed_physics": ("78 / 100", (10.2, 6.4), (3.8, 3.9), (0.24, 0.09)),
+    "uninformed_pose": ("60 / 100", (15.7, 5.6), (4.2, 3.0), (0.34, 0.20)),
+}
+PAPER_HARDWARE = {  # Table I, 40 real scenes (success, force failure, detached, ...)
+    "packitin": ("28 / 40", (10.74, 6.14), (5.0, 3.7), (5.36, 1.40)),
+    "uninformed_physics": ("8 / 40", (16.44, 5.68), (6.7, 5.7), (7.52, 2.31)),
+    "uninformed_pose": ("7 / 40", (17.85, 4.18), (7.7, 4.1), (4.97, 1.95)),
+}
+
+
+class BenchmarkError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class Trial:
+    index: int
+    method: str
+    seed: int
+    scene_file: Path
+
+
+def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True) -> list:
+    """(seed, file) of the first `count` seeds from first_seed whose scenes can be made."""
+    from tqdm import tqdm
+
+    from packitin_sim.scene import SceneGenerationError, generate_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    scenes, seed = [], first_seed
+    with tqdm(total=count, desc="scenes", unit="scene", disable=None if progress else True,
+              leave=False) as bar:
+        while len(scenes) < count:
+            if seed > first_seed + 10 * count + 100:
+                raise BenchmarkError(f"could not make {count} scenes from seed {first_seed}")
+            path = folder / f"scene_{seed:06d}.yaml"
+            try:
+                if not path.exists():
+                    generate_scene(seed).save(path)
+                scenes.append((seed, path))
+                bar.update()
+            except SceneGenerationError:
+                pass
+            seed += 1
+    return scenes
+
+
+def plan_trials(scenes, methods) -> list[Trial]:
+    trials = []
+    for method in methods:
+        for seed, path in scenes:
+            trials.append(Trial(len(trials), method, seed, path))
+    return trials
+
+
+class Worker:
+    """One graph (per method) in its own ROS domain, running its share of the trials."""
+
+    def __init__(self, number: int, args, profiles: dict, on_done):
+        self.number, self.args, self.profiles, self.on_done = number, args, profiles, on_done
+        self.domain = ros_isolation.random_domain_id()
+        self.error: Exception | None = None
+        self.stop = threading.Event()
+
+    def run(self, trials: list[Trial]) -> None:
+        try:
+            for method in dict.fromkeys(t.method for t in trials):
+                if self.stop.is_set():
+                    return
+                self._run_method(method, [t for t in trials if t.method == method])
+        except Exception as error:  # noqa: BLE001 - reported by the main thread
+            self.error = error
+
+    def _run_method(self, method: str, trials: list[Trial]) -> None:
+        import graph
+        import rclpy
+        import trial as trial_lib
+
+        args = self.args
+        overrides = trial_lib.graph_overrides(args.profile, method, args.mode == "lockstep",
+                                              args.extra, self.profiles)
+        overrides.setdefault("hardware", {})["scene_file"] = str(trials[0].scene_file)
+        env = ros_isolation.isolated_ros_env(domain_id=self.domain)
+        logs = args.out / "logs" / f"worker{self.number}_{method}"
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=self.domain)
+        try:
+            with ros_isolation.NodeProcesses(env, logs) as processes:
+                graph.start_processes(processes, overrides)
+                lockstep = args.mode == "lockstep"
+                # In lockstep, estimates flow only once the runner steps the hardware (reset).
+                graph.wait_until_up(context, timeout=180.0, cancelled=self.stop.is_set,
+                                    estimates=not lockstep)
+                runner = trial_lib.TrialRunner(context=context, lockstep=lockstep)
+                try:
+                    for t in trials:
+                        if self.stop.is_set():
+                            return
+                        self.on_done(t, self._run_trial(runner, processes, env, t))
+                finally:
+                    runner.close()
+        finally:
+            context.try_shutdown()
+
+    def _run_trial(self, runner, processes, env, t: Trial) -> dict:
+        import trial as trial_lib
+
+        started = time.monotonic()
+        bag = None
+        try:
+            runner.reset_to_file(t.scene_file)
+            if self.args.bags:
+                bag = self.args.out / "bags" / f"{t.method}_{t.seed:06d}"
+                self._start_recorder(processes, bag, t)
+            result = runner.run(t.seed, t.method, reset=False, time_limit=self.args.time_limit,
+                                timeout=self.args.trial_timeout).as_dict()
+        except trial_lib.TrialError as error:
+            result = {"seed": t.seed, "method": t.method, "outcome": "error",
+                      "message": str(error)}
+        finally:
+            if bag is not None:
+                processes.stop("recorder", timeout=10.0)
+        result.update(trial=t.index, worker=self.number, scene_file=t.scene_file.name,
+                      trial_wall_time=time.monotonic() - started)
+        if bag is not None:
+            result["bag"] = str(bag.relative_to(self.args.out))
+        return result
+
+    def _start_recorder(self, processes, bag: Path, t: Trial) -> None:
+        import graph
+
+        bag.parent.mkdir(parents=True, exist_ok=True)
+        custom = [f"run_id=bench_{t.method}_{t.seed}", f"scene={t.scene_file.name}",
+                  f"seed={t.seed}", f"method={t.method}", f"profile={self.args.profile}"]
+        processes.start("recorder", [sys.executable, str(graph.REPO / "bringup_scripts" /
+                                                         "recorder.py"),
+                                     "--out", str(bag), "--custom", *custom])
+        time.sleep(1.5)  # discovery: the recorder subscribes before the goal starts
+
+
+def summarise(results: list[dict], methods) -> dict:
+    from trial_metrics import mean_std
+
+    summary = {}
+    for method in methods:
+        rows = [r for r in results if r["method"] == method]
+        ok = [r for r in rows if r["outcome"] == "success"]
+        failures = {kind: sum(r["outcome"] == kind for r in rows) for kind in FAILURES}
+        # As in the paper, execution time leaves out trials that ended early on a fault.
+        timed = [r for r in rows if r["outcome"] in ("success", "timeout")]
+        metrics = {name: mean_std(r.get(name) for r in (timed if name == "execution_time"
+                                                        else rows)) for name in METRICS}
+        summary[method] = {"success": len(ok), "trials": len(rows), "failures": failures,
+                           "metrics": metrics}
+    return summary
+
+
+def _cell(stats: dict, scale: float = 1.0, digits: int = 1) -> str:
+    if stats["mean"] is None:
+        return "n/a"
+    return f"{stats['mean'] * scale:.{digits}f} ± {stats['std'] * scale:.{digits}f}"
+
+
+def results_markdown(summary: dict, config: dict) -> str:
+    paper = PAPER_SIMULATION if config["profile"] == "ideal" else PAPER_HARDWARE
+    source = ("Table II, simulation, 100 scenes" if config["profile"] == "ideal"
+              else "Table I, real hardware, 40 scenes")
+    lines = [f"# Benchmark: profile `{config['profile']}`, {config['scenes']} scenes from seed "
+             f"{config['seed']}, {config['mode']} mode", "",
+             f"Command: `{config['command']}`", "",
+             "| Method | Success | Force Failure | Object Detached | Exec Time (s) | Dist (cm) "
+             "| Force (N) |", "|---|---|---|---|---|---|---|"]
+    for method, s in summary.items():
+        m = s["metrics"]
+        lines.append(
+            f"| {LABELS.get(method, method)} | {s['success']} / {s['trials']} | "
+            f"{s['failures']['force_failure']} / {s['trials']} | "
+            f"{s['failures']['object_detached']} / {s['trials']} | "
+            f"{_cell(m['execution_time'])} | {_cell(m['final_distance'], 100)} | "
+            f"{_cell(m['mean_ee_force'], 1, 2)} |")
+    lines += ["", f"The paper ({source}):", "",
+              "| Method | Success | Exec Time (s) | Dist (cm) | Force (N) |", "|---|---|---|---|---|"]
+    for method in summary:
+        if method in paper:
+            success, t, d, f = paper[method]
+            lines.append(f"| {LABELS[method]} | {success} | {t[0]} ± {t[1]} | {d[0]} ± {d[1]} "
+                         f"| {f[0]} ± {f[1]} |")
+    lines += ["", "Failure metrics (mean ± std over trials): M_pos (mm), M_rot (deg), M_per "
+              "(objects predicted per frame)", "", "| Method | M_pos (mm) | M_rot (deg) | M_per |"
+              " Other failures |", "|---|---|---|---|---|"]
+    for method, s in summary.items():
+        m = s["metrics"]
+        other = ", ".join(f"{k} {v}" for k, v in s["failures"].items()
+                          if v and k not in ("force_failure", "object_detached"))
+        lines.append(f"| {LABELS.get(method, method)} | {_cell(m['m_pos'], 1000, 2)} | "
+                     f"{_cell(m['m_rot'], 57.29578, 2)} | {_cell(m['m_per'], 1, 2)} | "
+                     f"{other or '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def failure_box_plots(results: list[dict], path: Path) -> Path:
+    """M_pos, M_rot, M_per of PackItIn-like trials, successful against failed (the paper's
+    failure-mode figure): one panel per metric, one box per group and method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("m_pos", "M_pos (mm)", 1000.0), ("m_rot", "M_rot (deg)", 57.29578),
+              ("m_per", "M_per (objects / frame)", 1.0))
+    methods = list(dict.fromkeys(r["method"] for r in results))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4))
+    for ax, (key, label, scale) in zip(axes, panels, strict=True):
+        data, names = [], []
+        for method in methods:
+            for ok in (True, False):
+                values = [r[key] * scale for r in results if r["method"] == method
+                          and (r["outcome"] == "success") == ok and r.get(key) is not None]
+                data.append(values or [float("nan")])
+                names.append(f"{LABELS.get(method, method)}\n{'success' if ok else 'failed'}")
+        ax.boxplot(data, showmeans=True, whis=1.5,
+                   medianprops={"color": "maroon"},
+                   meanprops={"marker": "^", "markerfacecolor": "tab:blue",
+                              "markeredgecolor": "tab:blue"})
+        ax.set_xticks(range(1, len(names) + 1), names, fontsize=7)
+        ax.set_title(label)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def parse_args(argv):
+    import trial as trial_lib
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--methods", nargs="+", default=list(trial_lib.METHODS))
+    parser.add_argument("--profile", default="ideal")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=Path("out/benchmark"))
+    parser.add_argument("--bags", action="store_true", help="record a bag of every trial")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
+    parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")
+    parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
+    args = parser.parse_args(argv)
+    if args.scenes < 1 or args.workers < 1 or args.seed < 0 or args.time_limit <= 0:
+        raise BenchmarkError("--scenes and --workers must be >= 1, --seed >= 0, --time-limit > 0")
+    unknown = [m for m in args.methods if m not in trial_lib.METHODS]
+    if unknown:
+        raise BenchmarkError(f"unknown methods {unknown}; known: {list(trial_lib.METHODS)}")
+    profiles = trial_lib.load_profiles()
+    if args.profile not in profiles:
+        raise BenchmarkError(f"unknown profile {args.profile!r}; known: {sorted(profiles)}")
+    args.extra = {}
+    if args.params:
+        import yaml
+
+        try:
+            args.extra = yaml.safe_load(args.params.read_text()) or {}
+        except (OSError, yaml.YAMLError) as error:
+            raise BenchmarkError(f"cannot read {args.params}: {error}") from None
+    args.out = args.out.resolve()
+    return args, profiles
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args, profiles = parse_args(argv)
+    except BenchmarkError as error:
+        print(f"run_benchmark: {error}", file=sys.stderr)
+        return 2
+    ros_isolation.isolate_this_process()
+    from tqdm import tqdm
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+    try:
+        scenes = make_scenes(args.seed, args.scenes, args.out / "scenes")
+    except BenchmarkError as error:
+        print(f"run_benchmark: {error}", file=sys.stderr)
+        return 1
+    trials = plan_trials(scenes, args.methods)
+    results: list[dict] = []
+    lock = threading.Lock()
+    bar = tqdm(total=len(trials), desc="trials", unit="trial", disable=None)
+
+    def on_done(t: Trial, result: dict) -> None:
+        with lock:
+            results.append(result)
+            bar.update()
+            done = [r for r in results if r["outcome"] == "success"]
+            bar.set_postfix_str(f"{len(done)} packed")
+
+    workers = [Worker(k, args, profiles, on_done) for k in range(args.workers)]
+    threads = [threading.Thread(target=w.run, args=(trials[k::args.workers],), daemon=True)
+               for k, w in enumerate(workers)]
+    signal.signal(signal.SIGINT, lambda *_: [w.stop.set() for w in workers])
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        while thread.is_alive():
+            thread.join(0.2)
+    bar.close()
+    errors = [w.error for w in workers if w.error is not None]
+    if errors:
+        print(f"run_benchmark: a worker failed: {errors[0]} (logs in {args.out / 'logs'})",
+              file=sys.stderr)
+        return 1
+    results.sort(key=lambda r: r["trial"])
+    command = "bringup_scripts/run_benchmark.py " + " ".join(argv if argv is not None
+                                                             else sys.argv[1:])
+    config = {"scenes": len(scenes), "seed": args.seed, "seeds": [s for s, _ in scenes],
+              "methods": args.methods, "profile": args.profile, "workers": args.workers,
+              "mode": args.mode, "time_limit": args.time_limit, "overrides": args.extra,
+              "command": command, "wall_time": time.monotonic() - started}
+    summary = summarise(results, args.methods)
+    (args.out / "results.json").write_text(json.dumps(
+        {"config": config, "methods": summary, "trials": results}, indent=2) + "\n")
+    (args.out / "results.md").write_text(results_markdown(summary, config))
+    failure_box_plots(results, args.out / "failure_metrics.png")
+    print(f"results in {args.out} (results.json, results.md, failure_metrics.png); "
+          f"{config['wall_time']:.0f} s")
+    print(json.dumps({method: s["success"] for method, s in summary.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    raise SystemExit(main())

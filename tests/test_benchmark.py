@@ -1,0 +1,83 @@
+"""run_benchmark.py on two scenes (short trials): every file with its documented keys, and the
+same seed giving the same trials."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import ros_isolation
+
+SCRIPT = Path(__file__).resolve().parent.parent / "bringup_scripts" / "run_benchmark.py"
+METHODS = ["packitin", "uninformed_physics", "uninformed_pose"]
+
+
+def _benchmark(out: Path, params: Path, *extra):
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), "--scenes", "2", "--seed", "5", "--time-limit", "0.6",
+         "--out", str(out), "--params", str(params), *extra],
+        env=ros_isolation.isolated_ros_env(), capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("benchmark")
+    params = root / "graph.yaml"
+    params.write_text("planner:\n  num_samples: 30\n")
+    runs = []
+    for name in ("a", "b"):
+        proc = _benchmark(root / name, params)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        runs.append((root / name, proc))
+    return runs
+
+
+def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
+    out, proc = two_runs[0]
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert sorted(last) == sorted(METHODS)
+    results = json.loads((out / "results.json").read_text())
+    assert results["config"]["scenes"] == 2 and results["config"]["mode"] == "lockstep"
+    assert len(results["config"]["seeds"]) == 2
+    trials = results["trials"]
+    assert len(trials) == 6 and [t["trial"] for t in trials] == list(range(6))
+    for method in METHODS:
+        summary = results["methods"][method]
+        assert summary["trials"] == 2 and summary["success"] == last[method]
+        assert set(summary["failures"]) >= {"timeout", "force_failure", "object_detached"}
+        for metric in ("execution_time", "final_distance", "mean_ee_force", "m_pos", "m_rot",
+                       "m_per"):
+            assert set(summary["metrics"][metric]) >= {"mean", "std"}
+    for t in trials:  # 0.6 s cannot pack: every trial ends on its time limit
+        assert t["outcome"] == "timeout", t
+        assert t["seed"] in results["config"]["seeds"] and len(t["pack_pose"]) == 7
+    # Every method saw the same scenes.
+    assert {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "packitin"} == \
+        {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "uninformed_pose"}
+    markdown = (out / "results.md").read_text()
+    assert "| PackItIn | 0 / 2 |" in markdown and "93 / 100" in markdown
+    assert (out / "failure_metrics.png").stat().st_size > 10_000
+    assert len(list((out / "scenes").glob("scene_*.yaml"))) == 2
+
+
+def test_the_same_seed_gives_the_same_trials(two_runs):
+    (a, _), (b, _) = two_runs
+    first = json.loads((a / "results.json").read_text())["trials"]
+    second = json.loads((b / "results.json").read_text())["trials"]
+    assert [(t["method"], t["seed"], t["outcome"], t["collision_objects"]) for t in first] == \
+        [(t["method"], t["seed"], t["outcome"], t["collision_objects"]) for t in second]
+    for x, y in zip(first, second, strict=True):
+        assert x["pack_pose"] == pytest.approx(y["pack_pose"], abs=2e-3)
+        assert x["plan_cost"] == pytest.approx(y["plan_cost"], rel=0.05, abs=1e-3)
+
+
+def test_bad_arguments_exit_with_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--methods", "magic", "--out",
+                           str(tmp_path)], env=ros_isolation.isolated_ros_env(),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "unknown methods" in proc.stderr

@@ -224,7 +224,8 @@ def results_markdown(summary: dict, config: dict) -> str:
             f"{_cell(m['execution_time'])} | {_cell(m['final_distance'], 100)} | "
             f"{_cell(m['mean_ee_force'], 1, 2)} |")
     lines += ["", f"The paper ({source}):", "",
-              "| Method | Success | Exec Time (s) | Dist (cm) | Force (N) |", "|---|---|---|---|---|"]
+              "| Method | Success | Exec Time (s) | Dist (cm) | Force (N) |",
+              "|---|---|---|---|---|"]
     for method in summary:
         if method in paper:
             success, t, d, f = paper[method]

@@ -88,11 +88,10 @@ class TrialRunner:
         from rclpy.action import ActionClient
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_srvs.srv import SetBool
 
         from packitin_msgs.action import PackObject
         from packitin_msgs.msg import ObjectStateArray, SceneDescription
-        from std_srvs.srv import SetBool
-
         from packitin_msgs.srv import PlanPlacement, ResetScene, StepSimulation
 
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,

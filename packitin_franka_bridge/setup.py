@@ -9,6 +9,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", ["config/franka_bridge.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -16,5 +17,9 @@ setup(
     maintainer_email="maintainers@packitin.dev",
     description="Bridge from the PackItIn graph to a real Franka Panda under franka_ros2.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            "packitin_franka_bridge = packitin_franka_bridge.bridge_node:main",
+        ],
+    },
 )

@@ -38,10 +38,8 @@ from collections import deque
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -61,7 +59,15 @@ from packitin_msgs.msg import (
 )
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import declare, from_time, run_node, set_pose, set_stamp, set_xyz
+from packitin_sim.ros_util import (
+    declare,
+    declare_pose_topics,
+    from_time,
+    run_node,
+    set_pose,
+    set_stamp,
+    set_xyz,
+)
 from packitin_sim.scene_msg import scene_from_description
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -111,9 +117,6 @@ class EstimatorNode(Node):
                                 low=0.1, high=1000.0),
             joint_names=p("joint_names", list(panda.JOINT_NAMES), "the 7 arm joints, in "
                           "order (franka: panda_joint1..7 or fr3_joint1..7)"),
-            pose_topic_format=p("pose_topics.format", "/{body}/pose", "topic of a body's "
-                                "PoseStamped ({body} = its name); vrpn: "
-                                "/vrpn_mocap/{body}/pose"),
             use_pump_state=p("use_pump_state", True, "follow /pump/state: a released held "
                              "object stops colliding and is estimated from mocap alone"),
             time_jump_reset=p("time_jump_reset", 1.0, "s; input stamps this far back "
@@ -125,13 +128,9 @@ class EstimatorNode(Node):
             log_throttle=p("log_throttle", 2.0, "s between two warnings of the same kind",
                            low=0.0, high=3600.0),
         )
-        # Declared by type (an empty list default would be taken for a byte array).
-        bodies = self.declare_parameter(
-            "pose_topics.bodies", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-                read_only=True,
-                description="bodies that also come as PoseStamped on pose_topics.format "
-                            "(no validity flag: only staleness marks them lost); [''] = none"))
-        self.params["pose_bodies"] = [b for b in (bodies.value or []) if b]
+        self.params["pose_topic_format"], self.params["pose_bodies"] = declare_pose_topics(
+            self, "bodies that also come as PoseStamped on pose_topics.format (no validity "
+            "flag: only staleness marks them lost); [''] = none")
         # All callbacks share the node's one mutually exclusive group (no locks needed). In a
         # MultiThreadedExecutor (in-process graphs, component containers) rclpy's other threads
         # then busy-wait on the group while a callback runs; with Python's default 5 ms switch

@@ -61,6 +61,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from packitin_sim.mocap import PoseError, check_pose
 from packitin_sim.scene import Scene
 from packitin_sim.world import World, WorldOptions
 
@@ -512,19 +513,10 @@ def _finite_stamp(stamp) -> float:
 
 
 def _checked_pose(name: str, pos, quat, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    if pos is None or quat is None:
-        raise InputError("bad_pose", f"{name}: a valid measurement needs a pose")
-    pos = np.asarray(pos, dtype=float).reshape(-1)
-    quat = np.asarray(quat, dtype=float).reshape(-1)
-    if pos.shape != (3,) or quat.shape != (4,):
-        raise InputError("bad_pose", f"{name}: pose needs 3 + 4 numbers")
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
-        raise InputError("pose_nan", f"{name}: pose contains NaN or inf")
-    norm = float(np.linalg.norm(quat))
-    if abs(norm - 1.0) > tolerance:
-        raise InputError("quaternion_norm", f"{name}: quaternion norm {norm:.4f} is not 1 "
-                         f"(tolerance {tolerance})")
-    return pos.copy(), quat / norm
+    try:
+        return check_pose(name, pos, quat, tolerance)
+    except PoseError as error:
+        raise InputError(error.reason, str(error)) from None
 
 
 def _velocity_of(history) -> tuple[np.ndarray, np.ndarray]:

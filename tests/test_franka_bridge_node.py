@@ -1,0 +1,419 @@
+"""The franka bridge over real DDS against a fake Franka peer that speaks franka_ros2's topics
+and standard messages: state in, checked commands out, the pump, mocap, dry run."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from packitin_estimator.episodes import standing_scene
+from packitin_estimator.estimator_node import EstimatorNode
+from packitin_franka_bridge.bridge_node import FrankaBridgeNode
+from packitin_franka_bridge.mocap_relay import Transform
+from packitin_msgs.msg import (
+    MocapFrame,
+    ObjectState,
+    ObjectStateArray,
+    PumpState,
+    RobotStatus,
+    SceneDescription,
+)
+from packitin_msgs.srv import SetPump
+from packitin_sim import panda
+from packitin_sim.ros_util import from_time, set_pose, to_time
+
+OURS = list(panda.JOINT_NAMES)
+FR3 = [f"fr3_joint{i}" for i in range(1, 8)]
+HOME = panda.HOME_QPOS
+BODIES = ("tuna_can", "soup_can")
+UNIT = (1.0, 0.0, 0.0, 0.0)
+YAW_90 = (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))
+BRIDGE_YAML = str(Path(__file__).resolve().parent.parent
+                  / "packitin_franka_bridge/config/franka_bridge.yaml")
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+FF = np.array([2.0, -3.0, 1.5, 4.0, -0.5, 0.25, 0.1])  # feed-forward without gravity, Nm
+
+
+def model_gravity(q) -> np.ndarray:
+    """Gravity torques of the Panda model, computed here independently of the bridge."""
+    model = panda.panda_spec().compile()
+    data = mujoco.MjData(model)
+    data.qpos[panda.arm_qpos_adr(model)] = q
+    mujoco.mj_forward(model, data)
+    return data.qfrc_bias[panda.arm_dof_adr(model)].copy()
+
+
+class FakeFranka:
+    """franka_ros2 as the bridge sees it: joint states (fr3 names and fingers, torques with
+    gravity), the broadcaster's wrench, the trajectory controller's topic, vacuum services
+    and natnet_ros2-style poses."""
+
+    def __init__(self, graph):
+        self.node = n = graph.create_node("fake_franka")
+        self.q = HOME.copy()
+        self.tau_measured = model_gravity(self.q) + 0.5
+        self.wrench = np.zeros(6)          # franka's sign: what the robot exerts
+        self.poses: dict[str, tuple] = {}  # body -> (pos, quat) published every tick
+        self.trajectories: list[JointTrajectory] = []
+        self.pump_calls: list[str] = []
+        self.vacuum_ok = True
+        self.pub_joints = n.create_publisher(JointState, "/franka/joint_states", 10)
+        self.pub_wrench = n.create_publisher(
+            WrenchStamped, "/franka_robot_state_broadcaster/external_wrench_in_base_frame", 10)
+        self.pub_poses = {b: n.create_publisher(PoseStamped, f"/{b}/pose", 10)
+                          for b in (*BODIES, "crate")}
+        n.create_subscription(JointTrajectory, "/joint_trajectory_controller/joint_trajectory",
+                              self.trajectories.append, 10)
+        for name in ("vacuum", "dropoff", "stop"):
+            n.create_service(Trigger, f"/vacuum_gripper/{name}", self._pump(name))
+        n.create_timer(0.01, self._tick)
+
+    def _pump(self, name):
+        def serve(request, response):
+            self.pump_calls.append(name)
+            response.success = self.vacuum_ok or name != "vacuum"
+            response.message = "done" if response.success else "vacuum not reached (no part)"
+            return response
+        return serve
+
+    def _tick(self) -> None:
+        try:
+            self._publish()
+        except RCLError:
+            if self.node.context.ok():
+                raise  # else the test's context is shutting down
+
+    def _publish(self) -> None:
+        stamp = self.node.get_clock().now().to_msg()
+        msg = JointState(name=["fr3_finger_joint1", *reversed(FR3)],
+                         position=[0.04, *reversed(self.q.tolist())],
+                         velocity=[0.0] * 8,
+                         effort=[0.0, *reversed(self.tau_measured.tolist())])
+        msg.header.stamp = stamp
+        msg.header.frame_id = ""
+        self.pub_joints.publish(msg)
+        wrench = WrenchStamped()
+        wrench.header.stamp, wrench.header.frame_id = stamp, "fr3_link0"
+        f, t = wrench.wrench.force, wrench.wrench.torque
+        f.x, f.y, f.z, t.x, t.y, t.z = (float(v) for v in self.wrench)
+        self.pub_wrench.publish(wrench)
+        for body, pose in list(self.poses.items()):
+            out = PoseStamped()
+            out.header.stamp, out.header.frame_id = stamp, "world"
+            set_pose(out.pose, *pose)
+            self.pub_poses[body].publish(out)
+
+
+class Graph:
+    """Our graph's side: what the planner, MPC and estimator see of the bridge."""
+
+    def __init__(self, graph):
+        self.graph = graph
+        self.node = n = graph.create_node("our_graph")
+        self.latest = {}
+        for topic, kind in (("/joint_states", JointState), ("/external_wrench", WrenchStamped),
+                            ("/mocap/frames", MocapFrame), ("/pump/state", PumpState),
+                            ("/robot_status", RobotStatus)):
+            n.create_subscription(kind, topic, lambda m, t=topic: self.latest.__setitem__(t, m),
+                                  10)
+        self.pub_trajectory = n.create_publisher(JointTrajectory, "/joint_trajectory", 10)
+        self.pump = n.create_client(SetPump, "/pump/set")
+
+    def wait(self, topic, predicate=lambda m: True, timeout=10.0):
+        self.graph.wait_for(lambda: topic in self.latest and predicate(self.latest[topic]),
+                            timeout, f"a matching message on {topic}")
+        return self.latest[topic]
+
+    def send(self, points, names=OURS, stamp=None):
+        """A plan stamped with the latest joint state's time, as the MPC stamps them."""
+        self.graph.wait_for(lambda: self.pub_trajectory.get_subscription_count() > 0, 10.0,
+                            "the bridge to subscribe to /joint_trajectory")
+        msg = JointTrajectory(joint_names=list(names))
+        msg.header.stamp = self.wait("/joint_states").header.stamp if stamp is None \
+            else to_time(stamp)
+        for t, q, qd, tau in points:
+            msg.points.append(JointTrajectoryPoint(
+                positions=[float(v) for v in q], velocities=[float(v) for v in qd],
+                effort=[float(v) for v in tau],
+                time_from_start=Duration(sec=int(t), nanosec=int(round((t % 1) * 1e9)))))
+        self.pub_trajectory.publish(msg)
+
+
+def plan(n=5, dt=0.1):
+    """A slow motion of joint 1 from HOME with feed-forward FF (+ gravity, as a producer whose
+    torques include it)."""
+    points = []
+    for i in range(n):
+        q = HOME.copy()
+        q[0] += 0.02 * i
+        qd = np.zeros(7)
+        qd[0] = 0.2
+        points.append((i * dt, q, qd, FF + model_gravity(q)))
+    return points
+
+
+def start_bridge(graph, **overrides):
+    settings = {"joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
+                "commands.max_plan_age": 0.5, "commands.state_timeout": 0.5,
+                "pose_topics.bodies": list(BODIES), "safety.force_limit": 20.0,
+                "pump.held_object": "passata", **overrides}
+    return graph.add(FrankaBridgeNode(context=graph.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in settings.items()]))
+
+
+@pytest.fixture
+def setup(in_process_graph):
+    franka = FakeFranka(in_process_graph)
+    ours = Graph(in_process_graph)
+    return in_process_graph, franka, ours
+
+
+def wait_trajectories(graph, franka, count, what):
+    graph.wait_for(lambda: len(franka.trajectories) >= count, 10.0, what)
+    return franka.trajectories[count - 1]
+
+
+def is_stop(msg: JointTrajectory, q=HOME) -> bool:
+    point = msg.points[0]
+    return (len(msg.points) == 1 and from_time(msg.header.stamp) == 0.0
+            and np.allclose(point.positions, q) and not any(point.velocities)
+            and not any(point.effort))
+
+
+def test_state_in_with_names_mapped_and_the_emulators_interface(setup):
+    graph, franka, ours = setup
+    bridge = start_bridge(graph)
+    franka.wrench = np.array([1.0, -2.0, 3.0, 0.1, 0.2, -0.3])
+    joints = ours.wait("/joint_states")
+    assert list(joints.name) == OURS
+    np.testing.assert_allclose(joints.position, HOME)
+    # Measured torques without the model's gravity, as the emulator publishes efforts.
+    np.testing.assert_allclose(joints.effort, 0.5, atol=1e-9)
+    wrench = ours.wait("/external_wrench", lambda m: m.wrench.force.x != 0.0)
+    assert wrench.header.frame_id == "world"
+    f, t = wrench.wrench.force, wrench.wrench.torque
+    np.testing.assert_allclose([f.x, f.y, f.z, t.x, t.y, t.z], -franka.wrench)
+    status = ours.wait("/robot_status", lambda m: m.external_force > 0)
+    assert status.mode == RobotStatus.MODE_HOLDING and status.fault == ""
+    assert status.external_force == pytest.approx(math.sqrt(14.0))
+    # What the planner, MPC and estimator use of the emulator, same names and types.
+    published = dict(bridge.get_publisher_names_and_types_by_node("franka_bridge", "/"))
+    for topic, kind in (("/joint_states", "sensor_msgs/msg/JointState"),
+                        ("/external_wrench", "geometry_msgs/msg/WrenchStamped"),
+                        ("/mocap/frames", "packitin_msgs/msg/MocapFrame"),
+                        ("/pump/state", "packitin_msgs/msg/PumpState"),
+                        ("/robot_status", "packitin_msgs/msg/RobotStatus")):
+        assert published.get(topic) == [kind], topic
+    subscribed = dict(bridge.get_subscriber_names_and_types_by_node("franka_bridge", "/"))
+    assert subscribed["/joint_trajectory"] == ["trajectory_msgs/msg/JointTrajectory"]
+    services = dict(bridge.get_service_names_and_types_by_node("franka_bridge", "/"))
+    assert services["/pump/set"] == ["packitin_msgs/srv/SetPump"]
+
+
+def test_commands_are_forwarded_checked_and_stopped(setup):
+    graph, franka, ours = setup
+    bridge = start_bridge(graph)
+    ours.wait("/joint_states")
+    points = plan()
+    ours.send(points)
+    sent = wait_trajectories(graph, franka, 1, "the forwarded plan")
+    assert list(sent.joint_names) == FR3
+    assert from_time(sent.header.stamp) > 0  # the plan's own start time
+    for point, (t, q, qd, _) in zip(sent.points, points, strict=True):
+        assert from_time(point.time_from_start) == pytest.approx(t)
+        np.testing.assert_allclose(point.positions, q)
+        np.testing.assert_allclose(point.velocities, qd)
+        np.testing.assert_allclose(point.effort, FF, atol=1e-9)  # gravity removed
+    ours.wait("/robot_status", lambda m: m.mode == RobotStatus.MODE_TRACKING)
+
+    nan = [(t, q.copy(), qd, tau) for t, q, qd, tau in points]
+    nan[2][1][3] = math.nan
+    beyond_joint = [(t, q.copy(), qd, tau) for t, q, qd, tau in points]
+    beyond_joint[3][1][1] = 1.9  # joint 2's limit is 1.7628
+    extra = np.array([0.0] * 5 + [15.0, 0.0])  # joint 6's limit is 12 Nm
+    beyond_torque = [(t, q, qd, tau + extra) for t, q, qd, tau in points]
+    now = from_time(ours.wait("/joint_states").header.stamp)
+    for count, (bad, stamp) in enumerate(((nan, None), (beyond_joint, None),
+                                          (beyond_torque, None), (points, now - 2.0)), 2):
+        ours.send(bad, stamp=stamp)
+        stop = wait_trajectories(graph, franka, count, f"the stop for refusal {count - 1}")
+        assert list(stop.joint_names) == FR3 and is_stop(stop), stop
+    assert bridge.rejected == {"nan": 1, "limits": 1, "torque_limits": 1, "stale": 1}
+    assert bridge.sent == {"plan": 1, "stop": 4}
+
+    # A good plan goes through again; left without a successor it is stopped after the
+    # command timeout, before it ends.
+    ours.send(plan(n=20))
+    assert not is_stop(wait_trajectories(graph, franka, 6, "the next plan"))
+    stop = wait_trajectories(graph, franka, 7, "the command-timeout stop")
+    assert is_stop(stop, q=HOME)
+
+    # A force beyond safety.force_limit latches a force stop until ~/clear_fault.
+    franka.wrench = np.array([0.0, 0.0, -25.0, 0.0, 0.0, 0.0])
+    ours.wait("/robot_status", lambda m: m.mode == RobotStatus.MODE_FORCE_STOP)
+    franka.wrench = np.zeros(6)
+    count = len(franka.trajectories)
+    ours.send(plan())
+    graph.wait_for(lambda: bridge.rejected.get("force_stop") == 1, 10.0, "the refusal")
+    graph.wait_for(lambda: len(franka.trajectories) > count, 10.0, "a stop")
+    assert all(is_stop(m) for m in franka.trajectories[count - 1:])
+    graph.call(bridge.create_client(Trigger, "/franka_bridge/clear_fault"), Trigger.Request())
+    ours.wait("/robot_status", lambda m: m.mode != RobotStatus.MODE_FORCE_STOP)
+    count = len(franka.trajectories)
+    ours.send(plan())
+    assert not is_stop(wait_trajectories(graph, franka, count + 1, "a plan after clearing"))
+
+
+def test_mocap_bodies_go_invalid_when_their_poses_stop(setup):
+    graph, franka, ours = setup
+    start_bridge(graph, **{"mocap.timeout": 0.1})
+    franka.poses = {"tuna_can": ((0.58, 0.0, 0.03), UNIT), "soup_can": ((0.5, 0.09, 0.04), UNIT)}
+
+    def valid(msg):
+        return {b.name: b.valid for b in msg.bodies}
+
+    frame = ours.wait("/mocap/frames", lambda m: all(valid(m).values()))
+    assert frame.header.frame_id == "world"
+    tuna = next(b for b in frame.bodies if b.name == "tuna_can")
+    assert (tuna.pose.position.x, tuna.pose.position.z) == pytest.approx((0.58, 0.03))
+    del franka.poses["tuna_can"]
+    frame = ours.wait("/mocap/frames", lambda m: not valid(m)["tuna_can"])
+    assert valid(frame)["soup_can"]
+    tuna = next(b for b in frame.bodies if b.name == "tuna_can")
+    assert tuna.pose.position.x == pytest.approx(0.58)  # the last pose, marked invalid
+
+
+def test_pump_commands_reach_the_backend_and_errors_show_in_the_state(setup):
+    graph, franka, ours = setup
+    start_bridge(graph)
+    answer = graph.call(ours.pump, SetPump.Request(command=SetPump.Request.COMMAND_VACUUM))
+    assert answer.success and franka.pump_calls == ["vacuum"]
+    assert answer.state.state == PumpState.STATE_HOLDING
+    ours.wait("/pump/state", lambda m: m.state == PumpState.STATE_HOLDING
+              and m.attached_object == "passata")
+    answer = graph.call(ours.pump, SetPump.Request(command=SetPump.Request.COMMAND_DROP_OFF))
+    assert answer.success and franka.pump_calls[-1] == "dropoff"
+    franka.vacuum_ok = False
+    answer = graph.call(ours.pump, SetPump.Request(command=SetPump.Request.COMMAND_VACUUM))
+    assert not answer.success and "no part" in answer.message
+    state = ours.wait("/pump/state", lambda m: m.state == PumpState.STATE_ERROR)
+    assert "no part" in state.error
+    answer = graph.call(ours.pump, SetPump.Request(command=SetPump.Request.COMMAND_VACUUM,
+                                                   object_name="tuna_can"))
+    assert not answer.success and len(franka.pump_calls) == 3  # refused before the backend
+
+
+def test_dry_run_sends_nothing(setup):
+    graph, franka, ours = setup
+    bridge = start_bridge(graph, dry_run=True)
+    ours.wait("/joint_states")
+    ours.send(plan())
+    bad = [(t, q, qd, tau + 100.0) for t, q, qd, tau in plan()]
+    ours.send(bad)
+    graph.wait_for(lambda: bridge.would_send == {"plan": 1, "stop": 1}, 10.0,
+                   "the dry run's plan and stop")
+    answer = graph.call(ours.pump, SetPump.Request(command=SetPump.Request.COMMAND_VACUUM))
+    assert not answer.success and answer.message.startswith("dry run")
+    time.sleep(0.3)
+    assert franka.trajectories == [] and franka.pump_calls == []
+    assert bridge.sent == {"plan": 0, "stop": 0}
+
+
+def test_mocap_through_the_container_and_the_scene_file(setup, tmp_path):
+    graph, franka, ours = setup
+    scene = standing_scene({"tuna_can": (0.6, 0.05)}, scene_id="bridge_scene")
+    path = scene.save(tmp_path / "scene.yaml")
+    start_bridge(graph, **{"scene_file": str(path), "mocap.container_body": "crate",
+                           "pose_topics.bodies": ["crate", "tuna_can"],
+                           "pump.held_object": ""})
+    received = []
+    ours.node.create_subscription(SceneDescription, "/scene", received.append, LATCHED)
+    graph.wait_for(lambda: received, 10.0, "the latched scene")
+    assert received[0].scene_id == "bridge_scene"
+    # The cameras' frame is turned and shifted against the robot's; the crate's pose in the
+    # world comes from the scene, so the can lands where it stands relative to the crate.
+    world_from_mocap = Transform.from_list([2.0, -1.0, 0.3, *YAW_90]).inverse()
+    crate = world_from_mocap * Transform.from_list([*scene.container.pos, *UNIT])
+    tuna_world = Transform.from_list([0.6, 0.05, 0.04, *UNIT])
+    tuna = world_from_mocap * tuna_world
+    franka.poses = {"crate": (crate.pos, crate.quat), "tuna_can": (tuna.pos, tuna.quat)}
+    frame = ours.wait("/mocap/frames", lambda m: m.bodies[0].valid)
+    assert [b.name for b in frame.bodies] == ["tuna_can"]  # the crate is not an object
+    p = frame.bodies[0].pose.position
+    np.testing.assert_allclose([p.x, p.y, p.z], tuna_world.pos, atol=1e-9)
+    # The held object's name came from the scene.
+    answer = graph.call(ours.pump, SetPump.Request(command=SetPump.Request.COMMAND_VACUUM))
+    assert answer.state.attached_object == scene.object_to_pack
+
+
+def test_bad_input_is_dropped_and_the_node_keeps_working(setup):
+    graph, franka, ours = setup
+    bridge = start_bridge(graph)
+    ours.wait("/joint_states")
+    n = ours.node
+    joints = n.create_publisher(JointState, "/franka/joint_states", 10)
+    pose = n.create_publisher(PoseStamped, "/tuna_can/pose", 10)
+    graph.wait_for(lambda: joints.get_subscription_count() and pose.get_subscription_count(),
+                   10.0, "the bridge to subscribe")  # else the first messages may be lost
+    joints.publish(JointState(name=FR3[:6], position=[0.0] * 6))
+    joints.publish(JointState(name=FR3, position=[math.nan] * 7))
+    bad_pose = PoseStamped()
+    bad_pose.pose.orientation.w = 0.5
+    pose.publish(bad_pose)
+    ragged = JointTrajectory(joint_names=OURS, points=[JointTrajectoryPoint(
+        positions=[0.0] * 3, time_from_start=Duration())])
+    graph.wait_for(lambda: ours.pub_trajectory.get_subscription_count() > 0, 10.0,
+                   "the bridge to subscribe to /joint_trajectory")
+    ours.pub_trajectory.publish(ragged)
+    graph.wait_for(lambda: {"joint_names", "joint_nan", "quaternion_norm"} <= set(bridge.dropped)
+                   and bridge.rejected.get("trajectory") == 1, 10.0, "the drops")
+    count = len(franka.trajectories)
+    ours.send(plan())
+    assert not is_stop(wait_trajectories(graph, franka, count + 1, "a good plan after"))
+
+
+def test_the_yaml_file_configures_a_dry_run_and_loops_are_refused(in_process_graph):
+    node = in_process_graph.add(FrankaBridgeNode(
+        context=in_process_graph.context, cli_args=["--ros-args", "--params-file", BRIDGE_YAML]))
+    assert node.dry_run and node.names.franka[0] == "panda_joint1"
+    assert node.relay.container_body == "crate" and "passata" in node.relay.bodies
+    assert node.params["force_limit"] == 30.0
+    with pytest.raises(ValueError, match="resolves to our own /joint_states"):
+        FrankaBridgeNode(context=in_process_graph.context, parameter_overrides=[
+            Parameter("franka.joint_states", value="joint_states")])
+    with pytest.raises(ValueError, match="prefix"):
+        FrankaBridgeNode(context=in_process_graph.context, parameter_overrides=[
+            Parameter("joint_prefix", value="fr3")])
+
+
+def test_the_estimator_runs_unchanged_on_the_bridge(setup, tmp_path):
+    graph, franka, ours = setup
+    scene = standing_scene({"tuna_can": (0.6, 0.05)}, scene_id="bridge_scene")
+    start_bridge(graph, **{"scene_file": str(scene.save(tmp_path / "scene.yaml")),
+                           "pose_topics.bodies": ["tuna_can"]})
+    estimator = graph.add(EstimatorNode(context=graph.context))
+    tuna = (np.array([0.601, 0.049, 0.04]), np.array(UNIT))
+    franka.poses = {"tuna_can": tuna}
+    estimates = []
+    ours.node.create_subscription(ObjectStateArray, "/estimator/objects", estimates.append, 10)
+    graph.wait_for(lambda: estimates and any(
+        o.name == "tuna_can" and o.source == ObjectState.SOURCE_OBSERVED
+        for o in estimates[-1].objects), 20.0, "an observed tuna can")
+    state = next(o for o in estimates[-1].objects if o.name == "tuna_can")
+    p = state.pose.position
+    np.testing.assert_allclose([p.x, p.y, p.z], tuna[0], atol=1e-6)
+    assert estimator.dropped.get("joint_names", 0) == 0

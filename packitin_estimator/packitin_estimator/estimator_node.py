@@ -36,6 +36,7 @@ import sys
 import time
 from collections import deque
 
+import mujoco
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy._rclpy_pybind11 import RCLError
@@ -198,7 +199,8 @@ class EstimatorNode(Node):
         try:
             scene = scene_from_description(msg, self._catalogue)
             estimator = PhysicsEstimator(scene, self.config)
-        except (ValueError, KeyError) as error:
+        # FatalError: a scene of many overlapping objects overflows MuJoCo's contact stack.
+        except (ValueError, KeyError, mujoco.FatalError) as error:
             self.get_logger().error(f"scene {msg.scene_id!r} refused, keeping the previous "
                                     f"model: {error}")
             return
@@ -277,6 +279,9 @@ class EstimatorNode(Node):
             self._drop(error.reason, str(error))
 
     def _on_pump(self, msg: PumpState) -> None:
+        if msg.state > PumpState.STATE_ERROR:  # not a state: it must not release the object
+            self._drop("pump_state", f"unknown pump state {msg.state}")
+            return
         held = self.estimator.held_name if self.estimator else None
         attached = msg.state == PumpState.STATE_HOLDING and (
             not held or not msg.attached_object or msg.attached_object == held)

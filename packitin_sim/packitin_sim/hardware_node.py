@@ -135,6 +135,7 @@ class HardwareNode(Node):
         self.speed_factor = float(self.params["speed_factor"])
         self.last_command_stamp = 0.0
         self._rejections = 0
+        self.mocap_blackout = False  # fault injection: every body invalid (~/mocap_blackout)
         self._load_scene(self._initial_scene())
 
         sensor_qos = 10
@@ -156,6 +157,7 @@ class HardwareNode(Node):
         self.create_service(SetSpeedFactor, "~/set_speed_factor", self._on_speed_factor)
         self.create_service(RenderImage, "~/render", self._on_render)
         self.create_service(Trigger, "~/clear_fault", self._on_clear_fault)
+        self.create_service(SetBool, "~/mocap_blackout", self._on_mocap_blackout)
         self.create_service(SetPump, "/pump/set", self._on_pump)
         self._publish_scene()
 
@@ -326,9 +328,13 @@ class HardwareNode(Node):
         msg = self._mocap_msg
         msg.frame_number = self.frame_number
         set_stamp(msg.header.stamp, t)
-        for body, reading in zip(msg.bodies, self.mocap.read(self.world.data), strict=True):
-            set_pose(body.pose, reading.pos, reading.quat)
-            body.valid = bool(reading.valid)
+        if self.mocap_blackout:  # the poses stay the last reported, as a lost body's do
+            for body in msg.bodies:
+                body.valid = False
+        else:
+            for body, reading in zip(msg.bodies, self.mocap.read(self.world.data), strict=True):
+                set_pose(body.pose, reading.pos, reading.quat)
+                body.valid = bool(reading.valid)
         self.pub_mocap.publish(msg)
 
     def _publish_ground_truth(self, t: float) -> None:
@@ -378,6 +384,12 @@ class HardwareNode(Node):
             start = stamp if stamp > 0 else now  # stamp 0: start now (as ros2_control does)
             try:
                 trajectory = self.emulator.validate(list(msg.joint_names), points, start)
+                # A plan stamped longer ago than the command timeout (an overrunning planner)
+                # was made for a state the robot has left: following it would jump ahead.
+                age = now - start
+                if age > self.emulator.config.command_timeout:
+                    raise TrajectoryError(
+                        f"stale: stamped {age:.3f} s ago, more than controller.command_timeout")
             except TrajectoryError as error:
                 self._rejections += 1
                 self.get_logger().warn(f"trajectory rejected, holding position: {error}",
@@ -469,6 +481,16 @@ class HardwareNode(Node):
                 response.message = f"unknown pump command {request.command}"
             e = self.emulator
             response.state = PumpState(state=e.pump.state, attached_object=e.pump.attached_object)
+        return response
+
+    def _on_mocap_blackout(self, request, response):
+        """Fault injection: every mocap body invalid (all cameras lost) until switched off."""
+        with self._lock:
+            self.mocap_blackout = bool(request.data)
+        self.get_logger().warn("mocap blackout: every body invalid" if request.data
+                               else "mocap blackout over")
+        response.success = True
+        response.message = "mocap blackout on" if request.data else "mocap blackout off"
         return response
 
     def _on_clear_fault(self, request, response):

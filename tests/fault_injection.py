@@ -1,0 +1,266 @@
+"""Shared by the fault-injection tests (tests/test_faults_*.py): the whole graph as processes,
+a watcher node that records what the graph does, and ways to break it (kill, freeze, restart).
+
+Timings are never asserted on: everything waits for behaviour, with generous timeouts, and
+compares sim-time stamps where the hardware's own timeouts are concerned.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import threading
+import time
+from collections import deque
+
+import graph
+import numpy as np
+import pytest
+from action_msgs.msg import GoalStatus
+from geometry_msgs.msg import PoseStamped
+from rclpy.action import ActionClient
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+from trajectory_msgs.msg import JointTrajectory
+
+from packitin_msgs.action import PackObject
+from packitin_msgs.msg import MocapFrame, ObjectStateArray, RobotStatus, TaskStatus
+from packitin_msgs.srv import PlanPlacement
+from packitin_sim.ros_util import from_time
+
+from conftest import ProcessGraph
+
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+SENSOR = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
+                    reliability=ReliabilityPolicy.BEST_EFFORT)
+SCENE_SEED = 4
+# The paper's simulation (rigid pump, every body seen, no force stop): the faults injected are
+# then the only ones. Small planner caps keep a few hundred fuzzed requests cheap.
+OVERRIDES = {
+    "hardware": {"scene_seed": SCENE_SEED, "held_mode": "rigid", "mocap.occlusion": False,
+                 "safety.force_limit": 0.0},
+    "planner": {"num_samples": 24, "settle_steps": 24, "max_samples": 24,
+                "max_settle_steps": 24},
+}
+TERMINAL = {TaskStatus.OUTCOME_SUCCESS, TaskStatus.OUTCOME_TIMEOUT,
+            TaskStatus.OUTCOME_FORCE_FAILURE, TaskStatus.OUTCOME_OBJECT_DETACHED,
+            TaskStatus.OUTCOME_ABORTED}
+GOAL_DONE = {GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_ABORTED,
+             GoalStatus.STATUS_CANCELED}
+
+
+class Watch:
+    """The test's node in the graph's domain: records what the nodes publish, sends goals."""
+
+    def __init__(self, local):
+        self.local = local
+        self.node = local.create_node("fault_watch")
+        self._lock = threading.Lock()
+        self.joints: deque = deque(maxlen=20000)   # (stamp, q, qd, effort)
+        self.statuses: deque = deque(maxlen=5000)  # (stamp, mode, fault)
+        self.trajectories: deque = deque(maxlen=5000)  # (sim time at arrival, msg)
+        self.estimates: deque = deque(maxlen=5000)  # (stamp, {name: (source, pos, seen)})
+        self.frames: deque = deque(maxlen=2000)    # (stamp, [valid...])
+        self.task: deque = deque(maxlen=5000)      # TaskStatus
+        self.sim_time = 0.0
+        n = self.node
+        n.create_subscription(Clock, "/clock", self._on_clock, SENSOR)
+        n.create_subscription(JointState, "/joint_states", self._on_joints, SENSOR)
+        n.create_subscription(RobotStatus, "/robot_status", self._on_status, 50)
+        n.create_subscription(JointTrajectory, "/joint_trajectory", self._on_trajectory, 50)
+        n.create_subscription(ObjectStateArray, "/estimator/objects", self._on_estimate, 50)
+        n.create_subscription(MocapFrame, "/mocap/frames", self._on_frame, SENSOR)
+        n.create_subscription(TaskStatus, "/mpc/status", lambda m: self.task.append(m), LATCHED)
+        self.planner = n.create_client(PlanPlacement, "/plan_placement")
+        self.blackout = n.create_client(SetBool, "/hardware/mocap_blackout")
+        self.action = ActionClient(n, PackObject, "/pack_object")
+
+    # ---- recording ---------------------------------------------------------------------------
+    def _on_clock(self, msg: Clock) -> None:
+        # (Not from the joint states: the fuzzing tests publish some stamped far ahead.)
+        self.sim_time = max(self.sim_time, from_time(msg.clock))
+
+    def _on_joints(self, msg: JointState) -> None:
+        if len(msg.name) == 7 and len(msg.position) == 7:
+            self.joints.append((from_time(msg.header.stamp), np.array(msg.position),
+                                np.array(msg.velocity), np.array(msg.effort)))
+
+    def _on_status(self, msg: RobotStatus) -> None:
+        self.statuses.append((from_time(msg.header.stamp), msg.mode, msg.fault))
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        self.trajectories.append((self.sim_time, msg))
+
+    def _on_estimate(self, msg: ObjectStateArray) -> None:
+        states = {}
+        for s in msg.objects:
+            p = s.pose.position
+            states[s.name] = (s.source, np.array([p.x, p.y, p.z]), s.time_since_seen)
+        self.estimates.append((from_time(msg.header.stamp), states))
+
+    def _on_frame(self, msg: MocapFrame) -> None:
+        self.frames.append((from_time(msg.header.stamp), [b.valid for b in msg.bodies]))
+
+    # ---- queries -----------------------------------------------------------------------------
+    def plans_since(self, sim_time: float) -> list[JointTrajectory]:
+        """Multi-point trajectories (plans, not holds) that arrived after sim_time."""
+        return [m for t, m in list(self.trajectories) if t > sim_time and len(m.points) > 1]
+
+    def holds_since(self, sim_time: float) -> list[JointTrajectory]:
+        return [m for t, m in list(self.trajectories) if t > sim_time and len(m.points) == 1]
+
+    def statuses_since(self, sim_time: float) -> list[tuple]:
+        return [s for s in list(self.statuses) if s[0] > sim_time]
+
+    def joints_between(self, t0: float, t1: float = math.inf) -> list[tuple]:
+        return [j for j in list(self.joints) if t0 <= j[0] <= t1]
+
+    def stage(self) -> int | None:
+        return self.task[-1].stage if self.task else None
+
+    # ---- actions -----------------------------------------------------------------------------
+    def plan(self, timeout: float = 60.0, **fields) -> PlanPlacement.Response:
+        fields = {"num_samples": 16, "settle_steps": 16, "seed": 1, **fields}
+        return self.local.call(self.planner, PlanPlacement.Request(**fields), timeout)
+
+    def send_goal(self, plan: PlanPlacement.Response, time_limit: float,
+                  timeout: float = 90.0):
+        """Send a goal and return its handle once accepted. Retried: a request sent before a
+        restarted server is up is lost, and one that comes before the server has its scene
+        and states is rejected."""
+        goal = PackObject.Goal(pack_pose=plan.pack_pose,
+                               collision_objects=list(plan.collision_objects),
+                               time_limit=float(time_limit))
+        deadline = time.monotonic() + timeout
+        why = "no answer"
+        while time.monotonic() < deadline:
+            if not self.action.wait_for_server(timeout_sec=5.0):
+                continue
+            future = self.action.send_goal_async(goal)
+            answered = time.monotonic() + 5.0
+            while not future.done() and time.monotonic() < answered:
+                time.sleep(0.02)
+            if future.done():
+                handle = future.result()
+                if handle.accepted:
+                    return handle
+                why = self.task[-1].message if self.task else "rejected"
+            time.sleep(0.5)
+        pytest.fail(f"the /pack_object goal was not accepted within {timeout:.0f} s: {why}")
+
+    def result(self, handle, timeout: float = 120.0):
+        future = handle.get_result_async()
+        self.local.wait_for(future.done, timeout, "the /pack_object result")
+        return future.result()
+
+    def set_blackout(self, on: bool) -> None:
+        response = self.local.call(self.blackout, SetBool.Request(data=on), 20.0)
+        assert response.success, response.message
+
+    def wait_sim(self, seconds: float, timeout: float = 60.0) -> float:
+        """Wait for `seconds` of sim time to pass; returns the sim time then."""
+        target = self.sim_time + seconds
+        self.local.wait_for(lambda: self.sim_time >= target, timeout,
+                            f"{seconds:g} s of sim time")
+        return self.sim_time
+
+
+class FaultGraph:
+    """The graph's four nodes as processes, each of which can be killed, frozen and restarted."""
+
+    def __init__(self, log_dir, overrides: dict | None = None):
+        self.graph = ProcessGraph(log_dir)
+        self.overrides = overrides or OVERRIDES
+        self.specs = {spec.name: spec for spec in graph.NODES}
+        self.restarts: dict[str, int] = {}
+        try:
+            graph.start_processes(self.graph.processes, self.overrides)
+            graph.wait_until_up(self.graph.local.context, timeout=180.0)
+            self.watch = Watch(self.graph.local)
+            self.local = self.graph.local
+            self.local.wait_for(lambda: self.watch.joints and self.watch.estimates, 60.0,
+                                "joint states and estimates at the watcher")
+        except BaseException:
+            print(self.graph.close())  # never leave the processes behind
+            raise
+
+    @property
+    def processes(self):
+        return self.graph.processes
+
+    def pid(self, name: str) -> int:
+        return self.processes.running()[name]
+
+    def alive(self) -> dict[str, bool]:
+        """name -> whether the process still runs (of those started and not stopped)."""
+        procs = self.processes._procs  # the Popen objects: poll() reaps without racing them
+        return {name: proc.poll() is None for name, proc in procs.items()}
+
+    def assert_all_alive(self) -> None:
+        dead = [name for name, up in self.alive().items() if not up]
+        assert not dead, f"dead: {dead}\n" + "\n".join(
+            self.processes.log_text(n)[-3000:] for n in dead)
+
+    def restore(self) -> list[str]:
+        """Restart every node that is not running (a test that failed before its restart must
+        not take the tests after it down with it); returns their names."""
+        alive = self.alive()
+        missing = [spec.name for spec in graph.NODES if not alive.get(spec.name, False)]
+        for name in missing:
+            if name in alive:
+                self.processes.stop(name, signal.SIGKILL)
+            self.start(name)
+        if missing:
+            self.local.wait_for(lambda: self.watch.estimates and self.watch.sim_time > 0, 60.0,
+                                "the graph after restarting " + ", ".join(missing))
+        return missing
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        self.processes.stop(name, sig, timeout=10.0)
+
+    def freeze(self, name: str, seconds: float) -> None:
+        """SIGSTOP the node's process group for `seconds` of wall time, then SIGCONT."""
+        pid = self.pid(name)
+        os.killpg(pid, signal.SIGSTOP)
+        try:
+            time.sleep(seconds)
+        finally:
+            os.killpg(pid, signal.SIGCONT)
+
+    def start(self, name: str) -> None:
+        """(Re)start a node with the graph's parameters; the old log is kept beside."""
+        count = self.restarts[name] = self.restarts.get(name, 0) + 1
+        log = self.processes.log_dir / f"{name}.log"
+        if log.exists():
+            shutil.move(log, log.with_name(f"{name}.before_restart_{count}.log"))
+        self.processes.start(name, graph.node_argv(self.specs[name],
+                                                   self.overrides.get(name)))
+
+    def close(self) -> str:
+        return self.graph.close()
+
+
+def fault_graph_fixture(request, tmp_path_factory, overrides: dict | None = None):
+    """Body of a module-scoped fixture: the graph, its logs printed if a test failed."""
+    failed_before = request.session.testsfailed
+    fault_graph = FaultGraph(tmp_path_factory.mktemp("fault_graph_logs"), overrides)
+    try:
+        yield fault_graph
+    finally:
+        logs = fault_graph.close()
+        if request.session.testsfailed > failed_before:
+            print(logs[-40000:])
+
+
+def make_pack_pose(x: float, y: float, z: float) -> PoseStamped:
+    pose = PoseStamped()
+    pose.header.frame_id = "world"
+    pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = x, y, z
+    pose.pose.orientation.w = 1.0
+    return pose
+

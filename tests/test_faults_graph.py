@@ -1,0 +1,347 @@
+"""Faults injected into the running graph (every node its own process, real DDS): nodes killed
+mid-run and restarted, a mocap blackout, an MPC cycle that overruns, the recorder killed.
+
+One graph serves the module; each test starts a /pack_object run, injects its fault at INSERT
+(or, as the MPC does not reliably get there on generated scenes, a fixed sim time into the
+run) and asserts what the other nodes do. None depends on the packing succeeding.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fault_injection import GOAL_DONE, TERMINAL, fault_graph_fixture
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.rosbag2 import Reader
+from ruamel.yaml import YAML
+
+from packitin_msgs.msg import ObjectState, RobotStatus, TaskStatus
+from packitin_sim import panda
+from packitin_sim.ros_util import call_service
+
+SCRIPTS = Path(__file__).resolve().parent.parent / "bringup_scripts"
+sys.path.insert(0, str(SCRIPTS))
+import recorder  # noqa: E402
+
+COMMAND_TIMEOUT = 0.25  # s, hardware.yaml's controller.command_timeout
+STATE_TIMEOUT = 0.25    # s, mpc.yaml's state_timeout
+# Sim time the hardware may run between the test's last sight of /clock and the kill reaching
+# the node, on a loaded machine.
+SLACK = 0.25
+INSERT_OR_AFTER = 2.0   # s of sim time into a run: the fault is injected at INSERT or then
+
+
+@pytest.fixture(scope="module")
+def faults(request, tmp_path_factory):
+    yield from fault_graph_fixture(request, tmp_path_factory)
+
+
+@pytest.fixture
+def g(faults):
+    faults.restore()
+    yield faults
+    died = [name for name, up in faults.alive().items() if not up]
+    faults.restore()
+    assert not died, f"{died} died during the test"
+
+
+def start_run(g, time_limit: float):
+    """Plan, send the goal and wait for its first plan; (goal handle, sim time of the goal)."""
+    w = g.watch
+    plan = w.plan()
+    assert plan.success, plan.message
+    t0 = w.sim_time
+    handle = w.send_goal(plan, time_limit)
+    w.local.wait_for(lambda: len(w.plans_since(t0)) >= 2, 60.0, "plans of the new goal")
+    return handle, t0
+
+
+def wait_insert_or(g, t0: float, seconds: float = INSERT_OR_AFTER) -> bool:
+    """Until the MPC reports INSERT or `seconds` of sim time passed; True if at INSERT."""
+    w = g.watch
+    w.local.wait_for(lambda: w.stage() == TaskStatus.STAGE_INSERT or w.sim_time > t0 + seconds
+                     or (w.task and w.task[-1].outcome != TaskStatus.OUTCOME_RUNNING), 120.0,
+                     "INSERT or the time into the run")
+    return w.stage() == TaskStatus.STAGE_INSERT
+
+
+def end_run(g, handle, cancel: bool = True):
+    """Cancel (or await) the goal; the result, which must be a clear, terminal outcome."""
+    if cancel:
+        handle.cancel_goal_async()
+    response = g.watch.result(handle)
+    assert response.status in GOAL_DONE
+    assert response.result.outcome in TERMINAL, response.result
+    return response
+
+
+def assert_arm_holds(g, t0: float, seconds: float = 1.0) -> None:
+    """From sim time t0 on, the arm holds: it settles (a hold that begins in motion or in
+    contact gives a little, through the PD's compliance) and then stays put."""
+    w = g.watch
+    w.local.wait_for(lambda: w.sim_time > t0 + seconds, 60.0, "sim time to pass")
+    samples = w.joints_between(t0, t0 + seconds)
+    assert len(samples) > 10
+    q = np.array([s[1] for s in samples])
+    drift = np.abs(q - q[0]).max()
+    assert drift < 0.05, f"the arm moved {drift:.4f} rad while it should hold"
+    end = np.array([s[1] for s in samples if s[0] > t0 + 0.6 * seconds])
+    settled = np.abs(end - end[-1]).max()
+    assert settled < 0.003, f"the arm still moved {settled:.4f} rad at the end of the hold"
+
+
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def first_hold_after(g, t: float, timeout: float = 30.0) -> float:
+    """The stamp of the first /robot_status HOLDING after sim time t."""
+    w = g.watch
+    holding = lambda: [s for s in w.statuses_since(t) if s[1] == RobotStatus.MODE_HOLDING]
+    w.local.wait_for(lambda: holding(), timeout, "the hardware to report HOLDING")
+    return holding()[0][0]
+
+
+# ---- node death and restart ------------------------------------------------------------------
+def test_mpc_killed_mid_insert_the_robot_holds_and_a_restarted_mpc_runs_to_an_outcome(g):
+    w = g.watch
+    handle, t0 = start_run(g, time_limit=30.0)
+    at_insert = wait_insert_or(g, t0)
+    t_kill = w.sim_time
+    g.kill("mpc", signal.SIGKILL)
+    # The hardware holds within its command timeout of the last plan, and keeps holding.
+    held_at = first_hold_after(g, t_kill)
+    assert held_at - t_kill <= COMMAND_TIMEOUT + SLACK, (held_at, t_kill)
+    assert_arm_holds(g, held_at + 0.3)
+    assert not w.plans_since(t_kill + SLACK), "plans after the MPC died"
+
+    g.start("mpc")
+    t_restart = w.sim_time
+    response = w.plan()
+    assert response.success, response.message
+    handle = w.send_goal(response, time_limit=1.5)  # the run resumes with a new goal
+    result = end_run(g, handle, cancel=False)
+    assert w.plans_since(t_restart), "the restarted MPC published no plan"
+    print(f"MPC killed {'at INSERT' if at_insert else f'{INSERT_OR_AFTER} s into the run'}; "
+          f"hold {held_at - t_kill:.3f} s of sim time after the kill; after the restart: "
+          f"{result.result.message}")
+
+
+def test_estimator_killed_the_mpc_holds_and_resumes_when_it_is_back(g):
+    w = g.watch
+    handle, t0 = start_run(g, time_limit=60.0)
+    wait_insert_or(g, t0)
+    t_kill = w.sim_time
+    g.kill("estimator", signal.SIGKILL)
+    # Object states go stale: the MPC skips its cycles and holds the last good position.
+    w.local.wait_for(lambda: w.holds_since(t_kill), 30.0, "the MPC's hold")
+    t_stale = w.sim_time
+    # The hold is at the last good cycle's position (mpc_node): the arm goes back there and
+    # stays.
+    assert_arm_holds(g, t_stale + 0.8)
+    hold = np.array(w.holds_since(t_kill)[-1].points[0].positions)
+    assert np.abs(w.joints[-1][1] - hold).max() < 0.05  # within the PD's give in contact
+    assert not w.plans_since(t_stale), "plans from stale object states"
+
+    g.start("estimator")
+    t_restart = w.sim_time
+    w.local.wait_for(lambda: any(t > t_restart for t, _ in list(w.estimates)), 60.0,
+                     "estimates from the restarted estimator")
+    w.local.wait_for(lambda: len(w.plans_since(t_restart)) >= 3, 60.0,
+                     "the MPC to resume the same goal")
+    response = end_run(g, handle)
+    assert response.result.outcome == TaskStatus.OUTCOME_ABORTED  # canceled: a clear outcome
+
+
+def test_planner_killed_the_run_goes_on_and_a_restarted_planner_answers(g):
+    w = g.watch
+    handle, t0 = start_run(g, time_limit=60.0)
+    wait_insert_or(g, t0)
+    g.kill("planner", signal.SIGKILL)
+    t_kill = w.sim_time
+    w.local.wait_for(lambda: len(w.plans_since(t_kill)) >= 5, 60.0,
+                     "the MPC to go on without the planner")
+    from packitin_msgs.srv import PlanPlacement
+
+    with pytest.raises(TimeoutError):  # nobody answers (the old endpoint may linger)
+        call_service(w.planner, PlanPlacement.Request(num_samples=4), timeout=3.0)
+
+    g.start("planner")
+    deadline = time.monotonic() + 90.0
+    while True:  # until it has the scene and a state again
+        try:
+            response = call_service(w.planner, PlanPlacement.Request(
+                num_samples=16, settle_steps=16, seed=1), timeout=8.0)
+            if response.success or "no object states" not in response.message:
+                break
+        except TimeoutError:
+            pass
+        assert time.monotonic() < deadline, "the restarted planner never answered"
+        time.sleep(0.3)
+    assert response.success, response.message
+    assert response.samples_evaluated == 16 and response.pack_pose.header.frame_id == "world"
+    p = response.pack_pose.pose.position
+    assert abs(p.x - 0.55) < 0.12 and abs(p.y) < 0.14 and 0.0 < p.z < 0.2  # in the crate
+    end_run(g, handle)
+
+
+# ---- perception blackout ---------------------------------------------------------------------
+def test_a_2_s_mocap_blackout_is_predicted_through_and_the_run_ends_with_an_outcome(g):
+    w = g.watch
+    handle, t0 = start_run(g, time_limit=8.0)
+    wait_insert_or(g, t0, 1.5)
+    w.set_blackout(True)
+    try:
+        w.wait_sim(2.0)
+    finally:
+        w.set_blackout(False)
+    w.wait_sim(0.3)
+    # The blackout as the hardware published it: from its first all-invalid frame to its last.
+    frames = list(w.frames)
+    dark = [t for t, valid in frames if not any(valid)]
+    assert dark, "no frame of the blackout"
+    t_on, t_off = dark[0], dark[-1]
+    assert t_off - t_on > 1.5
+    assert all(not any(valid) for t, valid in frames if t_on <= t <= t_off), "a body was seen"
+    lost = [(t, s) for t, s in list(w.estimates) if t_on + 0.2 < t <= t_off]
+    before = [t for t, _ in list(w.estimates) if t_on - 2.0 < t < t_on]
+    print(f"estimates: {len(before) / 2.0:.1f} Hz before the blackout, "
+          f"{len(lost) / (t_off - t_on - 0.25):.1f} Hz during it")
+    assert len(lost) >= 5, "the estimator stopped publishing"
+    for t, states in lost:  # every body predicted, with a finite pose, seen before the blackout
+        for name, (source, pos, seen) in states.items():
+            assert source == ObjectState.SOURCE_PREDICTED, (t, name)
+            assert np.all(np.isfinite(pos)), (t, name)
+            assert t - seen <= t_on + 0.05, (t, name, seen)
+    plans = [m for m in w.plans_since(t_on) if _stamp(m) < t_off]
+    assert len(plans) >= 3, "the MPC stopped during the blackout"
+    g.assert_all_alive()
+    w.local.wait_for(lambda: any(t > t_off + 0.2 and all(
+        s[0] == ObjectState.SOURCE_OBSERVED for s in states.values())
+        for t, states in list(w.estimates)), 30.0, "every body observed again")
+    response = end_run(g, handle, cancel=False)  # the outcome, whatever it is, is recorded
+    print(f"after a {t_off - t_on:.2f} s blackout: outcome {response.result.outcome}: "
+          f"{response.result.message}")
+
+
+# ---- deadline overrun ------------------------------------------------------------------------
+def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
+    w = g.watch
+    handle, t0 = start_run(g, time_limit=60.0)
+    wait_insert_or(g, t0, 1.5)
+    t_freeze = w.sim_time
+    g.freeze("mpc", 0.5)  # every MPC thread stops mid-cycle: a 500 ms overrun, seen from outside
+    t_thaw = w.sim_time
+    w.local.wait_for(lambda: len(w.plans_since(t_thaw)) >= 3, 60.0, "plans after the overrun")
+    last = [m for t, m in list(w.trajectories) if t <= t_freeze and len(m.points) > 1][-1]
+    planned = np.array([p.positions for p in last.points])
+    low, high = planned.min(axis=0), planned.max(axis=0)
+    during = w.joints_between(t_freeze, t_thaw)
+    assert len(during) > 10
+    q_start = during[0][1]
+    low, high = np.minimum(low, q_start), np.maximum(high, q_start)
+    tolerance = 0.03  # rad of PD tracking error
+    for stamp, q, _, _ in during:  # never beyond what the last plan (or the hold) says
+        assert np.all(q > low - tolerance) and np.all(q < high + tolerance), stamp
+    # The cycle that was frozen publishes a plan for a state 0.5 s old: refused as stale, and
+    # the arm keeps holding until a fresh plan comes.
+    after = [(t, m) for t, m in list(w.trajectories) if t > t_thaw - 0.05 and len(m.points) > 1]
+    stale = [(t, m) for t, m in after if t - _stamp(m) > COMMAND_TIMEOUT + 0.05]
+    if stale:
+        assert "trajectory rejected, holding position: stale" in g.processes.log_text(
+            "hardware")
+        t_stale = stale[0][0]
+        fresh = [t for t, m in after if t > t_stale and t - _stamp(m) < COMMAND_TIMEOUT - 0.05]
+        w.local.wait_for(lambda: w.sim_time > t_stale + 0.1, 30.0, "sim time")
+        until = min(fresh[0] if fresh else t_stale + 0.1, t_stale + 0.1)
+        held = np.array([j[1] for j in w.joints_between(t_stale, until)])
+        if len(held) > 1:
+            assert np.abs(held - held[0]).max() < 0.005, "the arm followed a stale plan"
+    if t_thaw - t_freeze > COMMAND_TIMEOUT + SLACK:
+        held_at = first_hold_after(g, t_freeze)
+        assert held_at < t_thaw, "no hold while the MPC was frozen"
+    end_run(g, handle)
+
+
+# ---- recording -------------------------------------------------------------------------------
+def _start_recorder(g, bag: Path):
+    """Start the recorder and wait until it records the graph's main topics (from its log: a
+    killed recorder's subscriptions linger in the ROS graph for a while)."""
+    g.processes.start("recorder", [sys.executable, str(SCRIPTS / "recorder.py"), "--out",
+                                   str(bag), "--flush-period", "0.3", "--custom", "fault=test"])
+    log = lambda: g.processes.log_text("recorder")
+    g.watch.local.wait_for(lambda: all(f"recording {t} [" in log() for t in (
+        "/joint_states", "/scene", "/estimator/objects", "/mpc/status")), 60.0,
+        "the recorder to subscribe to the graph's topics")
+
+
+def _read_back(bag: Path) -> Counter:
+    """Per-topic counts of a complete bag; metadata, rosbags and mcap must agree."""
+    info = YAML(typ="safe").load((bag / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"]
+    meta = {t["topic_metadata"]["name"]: t["message_count"]
+            for t in info["topics_with_message_count"]}
+    assert info["message_count"] == sum(meta.values())
+    typestore = recorder.make_typestore()
+    counts, stamps = Counter(), []
+    with Reader(bag) as reader:
+        for connection, timestamp, data in reader.messages():
+            typestore.deserialize_cdr(data, connection.msgtype)
+            counts[connection.topic] += 1
+            stamps.append(timestamp)
+    assert {k: v for k, v in counts.items()} == {k: v for k, v in meta.items() if v}
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        decoded = Counter(channel.topic for _, channel, _, _ in make_reader(
+            f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert decoded == counts
+    if stamps:  # the metadata's time span is the messages'
+        assert info["starting_time"]["nanoseconds_since_epoch"] == min(stamps)
+        assert info["duration"]["nanoseconds"] == max(stamps) - min(stamps)
+    return counts
+
+
+def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_path):
+    bag = tmp_path / "killed"
+    handle, _ = start_run(g, time_limit=60.0)
+    _start_recorder(g, bag)
+    time.sleep(2.0)
+    g.kill("recorder", signal.SIGKILL)
+    _, _, scanned = recorder.scan_mcap(next(bag.glob("*.mcap")))
+    if recorder.bag_is_complete(bag):  # killed between two checkpoints
+        counts = _read_back(bag)
+    else:  # killed during a checkpoint: the complete records are recovered
+        counts = _read_back(recorder.recover_bag(bag))
+    assert sum(counts.values()) == len(scanned)
+    for topic in ("/joint_states", "/clock", "/mocap/frames", "/estimator/objects", "/scene"):
+        assert counts[topic] > 0, topic
+    end_run(g, handle)
+
+
+def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path):
+    bag = tmp_path / "stopped"
+    handle, _ = start_run(g, time_limit=60.0)
+    _start_recorder(g, bag)
+    time.sleep(2.0)
+    assert g.processes.stop("recorder", signal.SIGINT, timeout=30.0) == 0, \
+        g.processes.log_text("recorder")
+    assert recorder.bag_is_complete(bag)
+    counts = _read_back(bag)
+    for topic in ("/joint_states", "/joint_trajectory", "/mpc/status", "/scene"):
+        assert counts[topic] > 0, topic
+    assert counts["/scene"] == 1
+    end_run(g, handle)
+
+
+def test_the_joint_limits_hold_throughout(g):
+    """Over everything above: no joint state ever beyond the limits (holds included)."""
+    q = np.array([j[1] for j in list(g.watch.joints)])
+    effort = np.array([j[3] for j in list(g.watch.joints)])
+    assert np.all(q >= panda.JOINT_LOWER - 1e-3) and np.all(q <= panda.JOINT_UPPER + 1e-3)
+    assert np.all(np.abs(effort) <= panda.TORQUE_LIMITS + 1e-9)

@@ -21,6 +21,8 @@ mpc:
       pre_pack_tolerance: 0.03     # m, 3D distance to the pre-pack pose that ends PRE-PACK
       base_tolerance: 0.015        # m above the pack height that counts as the base (INSERT)
       fine_tune_tolerance: 0.015   # m, 3D distance to the pack pose that ends FINE-TUNE
+      # Beyond the paper: the pack pose's yaw must also be reached (G collides at that yaw).
+      pre_pack_yaw_tolerance: 0.2  # rad, yaw error (modulo a half turn) that ends PRE-PACK
     time_limit: 20.0               # s of sim time when a goal's time_limit is 0 (the paper's)
     continue_to_done: false        # false: succeed and hold at FINE-TUNE (the paper's success)
     log_throttle: 2.0              # s between two warnings of the same kind

@@ -6,6 +6,9 @@
 # Residuals (see the paper's "Residuals"):
 #   pos_x, pos_y, pos_z  held object position minus the stage's target (m)
 #   upright              x and y of the held object's z axis (sin of its tilt; 0 when upright)
+#   yaw                  the held object's yaw error (rad) to the pack pose's heading, or to its
+#                        opposite (the box looks the same), chosen once per goal; not in the
+#                        paper (optional, default 0): see below
 #   ee_force             force on the tool tip, held object's weight removed (N), 3 components
 #   rjl                  cosh(q - joint midpoint) - 1 per joint
 #   rjv                  joint velocity per joint (rad/s); a list gives per-joint weights
@@ -16,6 +19,7 @@
 scales:
   pos: 1.0
   upright: 1.0
+  yaw: 1.0
   ee_force: 10.0
   rjl: 1.0
   rjv: 1.0
@@ -26,12 +30,16 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # - rjl running weight 0.01 instead of 0.1: with quadratic norms over 100 steps, 0.1 held the
 #   carton 3-4 cm short of the pre-pack pose (joint 7 starts 0.8 rad from its midpoint);
 # - FINE_TUNE rjv 0.02 / 1.0 instead of 0: without any velocity cost the wrist spun freely.
+# - yaw, added: the planner's pose has a yaw and G is what collides at that yaw, but the paper's
+#   residuals leave the held object's yaw free; on generated scenes the carton arrived at the
+#   HOME yaw, up to 90 degrees off (a 63 x 90 mm footprint turned), onto other objects.
 stages:
   PRE_PACK:
     pos_x: {w: 2.0, w_f: 100.0}
     pos_y: {w: 2.0, w_f: 100.0}
     pos_z: {w: 0.1, w_f: 50.0}
     upright: {w: 0.1, w_f: 20.0}
+    yaw: {w: 1.0, w_f: 20.0}
     ee_force: {w: 0.0, w_f: 0.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: 0.02, w_f: 1.0}
@@ -42,6 +50,7 @@ stages:
     pos_y: {w: 1.0, w_f: 100.0}
     pos_z: {w: 1.0, w_f: 200.0}
     upright: {w: 0.0, w_f: 0.0}
+    yaw: {w: 0.1, w_f: 10.0}
     ee_force: {w: 1.0, w_f: 1.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02], w_f: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02]}
@@ -52,6 +61,7 @@ stages:
     pos_y: {w: 1.0, w_f: 200.0}
     pos_z: {w: 0.01, w_f: 20.0}
     upright: {w: 0.1, w_f: 20.0}
+    yaw: {w: 0.1, w_f: 20.0}
     ee_force: {w: 0.0, w_f: 0.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: 0.02, w_f: 1.0}

@@ -33,6 +33,9 @@ class MPCOptions:
     uninformed_physics: bool = False   # baseline: the container's objects removed from the model
     iterations_per_cycle: int = 1
     thresholds: StageThresholds = field(default_factory=StageThresholds)
+    # "slide": the container's objects only translate in the model; "free": they also rotate
+    # (simulated; the optimiser state keeps their positions only).
+    object_joints: str = "slide"
 
 
 @dataclass
@@ -63,19 +66,32 @@ class PackingMPC:
         self.options = options
         self.world = World(scene, nominal_options(options.timestep,
                                                   not options.uninformed_physics,
-                                                  task_sensors=True, object_joints="slide"))
+                                                  task_sensors=True,
+                                                  object_joints=options.object_joints))
         self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
                               options.derivative_interval, options.threads)
         self.task: PackingTask | None = None
         self._last_time: float | None = None
         self._data = mujoco.MjData(self.world.model)
 
-    def set_goal(self, pack_position: np.ndarray, collision_objects: list[str]) -> None:
+    def set_goal(self, pack_position: np.ndarray, collision_objects: list[str],
+                 pack_quat: np.ndarray | None = None) -> None:
         """A new packing goal: G by name; objects not in the model (Uninformed Physics) are
-        ignored. Raises ValueError for a goal outside the container."""
+        ignored; pack_quat (wxyz), when given, is the yaw to pack at. Raises ValueError for a
+        goal outside the container."""
         pack_position = np.asarray(pack_position, float)
         if pack_position.shape != (3,) or not np.all(np.isfinite(pack_position)):
             raise ValueError("the pack position must be 3 finite numbers")
+        yaw_axis = None
+        if pack_quat is not None:
+            quat = np.asarray(pack_quat, float)
+            if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-6:
+                raise ValueError("the pack orientation must be a non-zero quaternion (wxyz)")
+            rotation = np.zeros(9)
+            mujoco.mju_quat2Mat(rotation, quat / np.linalg.norm(quat))
+            x_axis = rotation.reshape(3, 3)[:2, 0]
+            if np.linalg.norm(x_axis) > 1e-3:  # no yaw for an x axis pointing up or down
+                yaw_axis = x_axis / np.linalg.norm(x_axis)
         container = self.world.scene.container
         local = container.world_to_container(pack_position)
         half = 0.5 * np.array(container.size[:2])
@@ -86,7 +102,8 @@ class PackingMPC:
         names = self.world.object_names
         repulsed = tuple(names.index(n) for n in collision_objects if n in names)
         inside = lambda p: bool(np.all(np.abs(container.world_to_container(p)[:2]) <= half))
-        self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside)
+        self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside,
+                                yaw_axis)
         self.optimizer.reset_controls()
         self._last_time = None
 
@@ -100,13 +117,21 @@ class PackingMPC:
         d.qpos[w.arm_qpos] = measured.q
         d.qvel[w.arm_dof] = measured.qd
         for name, qadr, dadr in zip(w.object_names, w.object_qpos, w.object_dof, strict=True):
+            free = w.options.object_joints == "free"
             if name in measured.objects:
                 pos, quat = measured.objects[name]
                 d.qpos[qadr:qadr + 3] = pos
-                # The model's objects only translate: they keep the measured orientation.
-                w.set_object_orientation(name, quat)
+                if free:
+                    d.qpos[qadr + 3:qadr + 7] = quat
+                else:  # the model's objects only translate: they keep the measured orientation
+                    w.set_object_orientation(name, quat)
             if name in measured.object_velocities:
-                d.qvel[dadr:dadr + 3] = measured.object_velocities[name][3:]  # linear, world
+                velocity = measured.object_velocities[name]  # angular, linear; world
+                d.qvel[dadr:dadr + 3] = velocity[3:]
+                if free and name in measured.objects:  # a free joint's angular part is local
+                    rotation = np.zeros(9)
+                    mujoco.mju_quat2Mat(rotation, np.asarray(measured.objects[name][1], float))
+                    d.qvel[dadr + 3:dadr + 6] = rotation.reshape(3, 3).T @ velocity[:3]
         return self.optimizer.full_state(d)
 
     def held_position(self, x: np.ndarray) -> np.ndarray:
@@ -124,7 +149,9 @@ class PackingMPC:
                                                               / dt))
         self._last_time = measured.time
         held = self.held_position(x0)
-        stage = self.task.update(held, elapsed)
+        held_xaxis = self._data.xmat[self.world.held_body].reshape(3, 3)[:, 0].copy()
+        self.task.choose_yaw_axis(held_xaxis, float(measured.q[6]))
+        stage = self.task.update(held, elapsed, held_xaxis)
         self.optimizer.shift(elapsed)
         stats = None
         for _ in range(max(1, self.options.iterations_per_cycle)):
@@ -145,6 +172,7 @@ class EpisodeResult:
     mean_ee_force: float
     cycles: int
     mean_iteration_time: float
+    max_ee_force: float = 0.0  # N, largest external end-effector force of any step
 
 
 class ClosedLoop:
@@ -201,7 +229,8 @@ class ClosedLoop:
         return EpisodeResult(outcome, self.mpc.task.stage, e.time - start,
                              self.mpc.task.distance(held), reached,
                              float(np.mean(forces)) if forces else 0.0, cycles,
-                             float(np.mean(iteration_times)) if iteration_times else math.nan)
+                             float(np.mean(iteration_times)) if iteration_times else math.nan,
+                             float(np.max(forces)) if forces else 0.0)
 
 
 def plan_points(plan: Plan) -> list[dict]:

@@ -18,8 +18,10 @@ import yaml
 from packitin_sim import panda
 
 STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
-RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "ee_force", "rjl", "rjv",
+RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "yaw", "ee_force", "rjl", "rjv",
              "obstacle_repulsion", "control")
+# Residuals a weights file may leave out (weight 0): not in the paper's Table.
+OPTIONAL_RESIDUALS = ("yaw",)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "config" / "weights.yaml"
 JOINT_MID = 0.5 * (panda.JOINT_LOWER + panda.JOINT_UPPER)
 
@@ -54,6 +56,9 @@ def load_weights(path: str | Path | None = None) -> Weights:
             raise ValueError(f"{path}: stages.{stage} is missing")
         running, terminal = {}, {}
         for name in RESIDUALS:
+            if name in OPTIONAL_RESIDUALS and name not in entry:
+                running[name] = terminal[name] = np.zeros(_components(name))
+                continue
             if name not in entry or not {"w", "w_f"} <= set(entry[name]):
                 raise ValueError(f"{path}: stages.{stage}.{name} needs w and w_f")
             n = _components(name)
@@ -67,7 +72,8 @@ def load_weights(path: str | Path | None = None) -> Weights:
         stages[stage] = StageWeights(running, terminal)
     scales = {name: float((data.get("scales") or {}).get(key, 1.0))
               for name, key in (("pos_x", "pos"), ("pos_y", "pos"), ("pos_z", "pos"),
-                                ("upright", "upright"), ("ee_force", "ee_force"), ("rjl", "rjl"),
+                                ("upright", "upright"), ("yaw", "yaw"),
+                                ("ee_force", "ee_force"), ("rjl", "rjl"),
                                 ("rjv", "rjv"), ("obstacle_repulsion", "obstacle_repulsion"),
                                 ("control", "control"))}
     if any(s <= 0 for s in scales.values()):
@@ -83,6 +89,7 @@ class TaskTarget:
     target: np.ndarray                 # (3,) goal position of the held object
     repulsed: tuple[int, ...] = ()     # indices (into the model's objects) of the list G
     or_steps_elapsed: int = 0          # MPC steps since INSERT began (for the OR decay)
+    yaw_axis: np.ndarray | None = None  # (2,) wanted x axis of the held object in world xy
 
 
 @dataclass
@@ -96,6 +103,7 @@ class TrajectoryQuantities:
     qd: np.ndarray           # (T+1, 7)
     objects_xy: np.ndarray   # (T+1, N, 2) objects' positions
     controls: np.ndarray     # (T, 7)
+    held_xaxis: np.ndarray | None = None  # (T+1, 3), for the yaw residual
 
 
 class TaskCost:
@@ -134,6 +142,7 @@ class TaskCost:
             "pos_y": qt.held_pos[:, 1:2] - target.target[1],
             "pos_z": qt.held_pos[:, 2:3] - target.target[2],
             "upright": qt.held_zaxis[:, :2],
+            "yaw": self._yaw(qt, target)[0],
             "ee_force": qt.tip_force - self.tip_weight,
             "rjl": np.cosh(qt.q - JOINT_MID) - 1.0,
             "rjv": qt.qd,
@@ -145,6 +154,25 @@ class TaskCost:
         else:
             blocks["obstacle_repulsion"] = np.zeros((T + 1, 1))
         return blocks
+
+    @staticmethod
+    def _yaw(qt: TrajectoryQuantities, target: TaskTarget):
+        """The yaw error in rad (from the held object's x axis to target.yaw_axis), and
+        d r / d x_held (T+1, 3) for the sensor chain rule. An angle, not its sine: the sine's
+        gradient vanishes at the 90 degree errors that matter most. Which of the box's two
+        symmetric axes to aim for is the task's choice (PackingTask.choose_yaw_axis)."""
+        n = qt.held_pos.shape[0]
+        if target.yaw_axis is None or qt.held_xaxis is None:
+            return np.zeros((n, 1)), np.zeros((n, 3))
+        a, x = np.asarray(target.yaw_axis, float), qt.held_xaxis
+        c = x[:, 0] * a[1] - x[:, 1] * a[0]  # cross product, z
+        d = x[:, 0] * a[0] + x[:, 1] * a[1]  # dot product
+        r = np.arctan2(c, d)
+        norm2 = np.maximum(c * c + d * d, 1e-9)
+        grad = np.zeros((n, 3))
+        grad[:, 0] = (d * a[1] - c * a[0]) / norm2
+        grad[:, 1] = (-d * a[0] - c * a[1]) / norm2
+        return r[:, None], grad
 
     def total(self, quantities: TrajectoryQuantities, target: TaskTarget) -> float:
         T = quantities.controls.shape[0]
@@ -182,6 +210,11 @@ class TaskCost:
             add(name, blocks[name], jp[:, axis:axis + 1], jpu[:, axis:axis + 1], weights[name])
         add("upright", blocks["upright"], sensor_jac_x["held_zaxis"][:, :2],
             sensor_jac_u["held_zaxis"][:, :2], weights["upright"])
+        if "held_xaxis" in sensor_jac_x:
+            grad = self._yaw(quantities, target)[1]
+            add("yaw", blocks["yaw"], np.einsum("tk,tkx->tx", grad, sensor_jac_x["held_xaxis"])
+                [:, None], np.einsum("tk,tku->tu", grad, sensor_jac_u["held_xaxis"])[:, None],
+                weights["yaw"])
         add("ee_force", blocks["ee_force"], sensor_jac_x["tip_force"],
             sensor_jac_u["tip_force"], weights["ee_force"])
         jx = np.zeros((T + 1, 7, nx))

@@ -30,6 +30,24 @@ from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 
 FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 ALPHAS = (1.0, 0.4, 0.12, 0.03)
+HELD_XAXIS_SENSOR = "held_xaxis"
+
+
+def add_yaw_sensor(world: World) -> None:
+    """Give a nominal world a sensor of the held object's x axis (the yaw residual), in place:
+    the world model's task sensors have only its position and z axis. Sensors go last in the
+    model, so no other index changes; the world gets a new model and data."""
+    m = world.model
+    if world.held_body < 0 or mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR,
+                                                HELD_XAXIS_SENSOR) >= 0:
+        return
+    world.spec.add_sensor(name=HELD_XAXIS_SENSOR, type=mujoco.mjtSensor.mjSENS_FRAMEXAXIS,
+                          objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=world.held_name)
+    geom_quat = m.geom_quat.copy()  # measured object orientations set on the old model
+    world.model = world.spec.compile()
+    world.model.geom_quat[:] = geom_quat
+    world.data = mujoco.MjData(world.model)
+    world.reset()
 
 
 @dataclass
@@ -49,6 +67,7 @@ class ILQR:
                  derivative_interval: int = 10, threads: int = 2, fd_eps: float = 1e-6):
         if world.options.held_mode != "rigid" or not world.options.task_sensors:
             raise ValueError("the optimiser needs a nominal world (rigid pump, task sensors)")
+        add_yaw_sensor(world)
         self.world, self.model = world, world.model
         m = self.model
         self.T = int(horizon)
@@ -72,7 +91,8 @@ class ILQR:
         self._qpos = slice(1, 1 + m.nq)
         self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
         self.sensor = {name: slice(int(m.sensor(name).adr[0]), int(m.sensor(name).adr[0]) + 3)
-                       for name in (HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, panda.TIP_FORCE_SENSOR)}
+                       for name in (HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, panda.TIP_FORCE_SENSOR,
+                                    HELD_XAXIS_SENSOR)}
         held_mass = float(m.body_subtreemass[world.held_body])
         # At rest with the tool pointing down, the tip sensor reads the held object's weight
         # along the tool axis: remove it so EE FORCE penalises contact forces only.
@@ -125,12 +145,10 @@ class ILQR:
         derivative_time = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        jac_x = {key: Cx[:, self.sensor[name]] for key, name in (
-            ("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
-            ("tip_force", panda.TIP_FORCE_SENSOR))}
-        jac_u = {key: Cu[:, self.sensor[name]] for key, name in (
-            ("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
-            ("tip_force", panda.TIP_FORCE_SENSOR))}
+        keys = (("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
+                ("tip_force", panda.TIP_FORCE_SENSOR), ("held_xaxis", HELD_XAXIS_SENSOR))
+        jac_x = {key: Cx[:, self.sensor[name]] for key, name in keys}
+        jac_u = {key: Cu[:, self.sensor[name]] for key, name in keys}
         l_x, l_u, l_xx, l_uu, l_ux = self.cost.derivatives(quantities, target, jac_x, jac_u)
         k, K = self._backward(A, B, l_x, l_u, l_xx, l_uu, l_ux)
         backward_time = time.perf_counter() - t0
@@ -187,7 +205,8 @@ class ILQR:
             held_pos=S[:, self.sensor[HELD_POS_SENSOR]],
             held_zaxis=S[:, self.sensor[HELD_ZAXIS_SENSOR]],
             tip_force=S[:, self.sensor[panda.TIP_FORCE_SENSOR]],
-            q=qpos[:, w.arm_qpos], qd=qvel[:, w.arm_dof], objects_xy=objects, controls=U)
+            q=qpos[:, w.arm_qpos], qd=qvel[:, w.arm_dof], objects_xy=objects, controls=U,
+            held_xaxis=S[:, self.sensor[HELD_XAXIS_SENSOR]])
 
     def _fd_at(self, t: int, worker: int):
         m, d = self.model, self._datas[worker]

@@ -216,6 +216,10 @@ class MpcNode(Node):
             fine_tune_tolerance=p("thresholds.fine_tune_tolerance", th.fine_tune_tolerance,
                                   "m, 3D distance to the pack pose that ends FINE-TUNE (DONE)",
                                   low=1e-4, high=1.0),
+            pre_pack_yaw_tolerance=p("thresholds.pre_pack_yaw_tolerance",
+                                     th.pre_pack_yaw_tolerance, "rad, yaw error (modulo a half "
+                                     "turn) to the pack pose that still ends PRE-PACK", low=1e-3,
+                                     high=3.2),
             time_limit=p("time_limit", 20.0, "s of sim time for a goal whose time_limit is 0 "
                          "(the paper's 20 s)", low=0.01, high=1e6),
             continue_to_done=p("continue_to_done", False, "after FINE-TUNE is reached (success), "
@@ -234,9 +238,10 @@ class MpcNode(Node):
             derivative_interval=int(prm["derivative_interval"]), threads=int(prm["threads"]),
             uninformed_physics=bool(prm["uninformed_physics"]),
             iterations_per_cycle=int(prm["iterations_per_cycle"]),
-            thresholds=StageThresholds(float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
-                                       float(prm["base_tolerance"]),
-                                       float(prm["fine_tune_tolerance"])))
+            thresholds=StageThresholds(
+                float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
+                float(prm["base_tolerance"]), float(prm["fine_tune_tolerance"]),
+                float(prm["pre_pack_yaw_tolerance"])))
         self.weights_file = prm["weights_file"] or default_weights_file()
         self.weights = load_weights(self.weights_file)  # a bad file is a start-up error
         self.catalogue = load_catalogue(prm["catalogue_file"] or None)
@@ -421,12 +426,14 @@ class MpcNode(Node):
             return self._reject("no joint state yet on /joint_states")
         if self.informed and self._objects.get() is None:
             return self._reject(f"no object states yet on {self.object_state_topic}")
-        position, _ = from_pose(goal.pack_pose.pose)
+        position, orientation = from_pose(goal.pack_pose.pose)
+        # The pose's yaw is the planner's (G collides at it); an all-zero quaternion: no yaw.
+        orientation = orientation if np.linalg.norm(orientation) > 1e-6 else None
         with self._mpc_lock:
             if self.mpc is not mpc:
                 return self._reject("the scene changed while the goal arrived: send it again")
             try:
-                mpc.set_goal(position, list(goal.collision_objects))
+                mpc.set_goal(position, list(goal.collision_objects), orientation)
             except ValueError as error:
                 return self._reject(str(error))
             task = mpc.task

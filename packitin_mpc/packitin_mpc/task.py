@@ -4,6 +4,9 @@ PRE_PACK: reach the pack pose lifted by a clearance dz (G empty).
 INSERT: go for the pack pose with the obstacle repulsion of G; done when the held object
         reaches the container base (its height within base_tolerance of the pack pose's).
 FINE_TUNE: refine towards the pack pose until within fine_tune_tolerance (3D); then DONE.
+
+Beyond the paper, a goal may carry the pack pose's yaw: PRE-PACK then also ends only within
+pre_pack_yaw_tolerance of it.
 """
 
 from __future__ import annotations
@@ -23,19 +26,26 @@ class StageThresholds:
     pre_pack_tolerance: float = 0.03    # m, 3D distance to the pre-pack pose to go on
     base_tolerance: float = 0.015       # m, height above the pack pose that counts as the base
     fine_tune_tolerance: float = 0.015  # m, 3D distance to the pack pose that completes
+    # rad: yaw error (modulo the box's half turn) that still ends PRE-PACK, when the goal has a
+    # yaw. G comes from the planner's pose with its yaw: a carton turned by 90 degrees covers
+    # a different footprint.
+    pre_pack_yaw_tolerance: float = 0.2
 
 
 class PackingTask:
     """Stage logic for one packing goal; `update` moves it on, `target` feeds the cost."""
 
     def __init__(self, pack_position: np.ndarray, repulsed: tuple[int, ...],
-                 thresholds: StageThresholds = StageThresholds(), inside=None):
+                 thresholds: StageThresholds = StageThresholds(), inside=None,
+                 yaw_axis: np.ndarray | None = None):
         """inside(p) -> bool: whether a held-object position is over the container's floor;
         reaching the pack height anywhere else is not reaching the base."""
         self.inside = inside or (lambda p: True)
         self.pack_position = np.asarray(pack_position, float)
         self.repulsed = tuple(repulsed)
         self.thresholds = thresholds
+        self.yaw_axis = None if yaw_axis is None else np.asarray(yaw_axis, float)
+        self._yaw_chosen = False
         self.stage = PRE_PACK
         self.insert_steps = 0  # MPC model steps spent in INSERT (drives the OR decay)
 
@@ -46,12 +56,39 @@ class PackingTask:
     def distance(self, held_position: np.ndarray) -> float:
         return float(np.linalg.norm(np.asarray(held_position) - self.pack_position))
 
-    def update(self, held_position: np.ndarray, elapsed_steps: int = 0) -> str:
-        """Advance the stage from the held object's position; returns the stage."""
+    def yaw_error(self, held_xaxis: np.ndarray | None) -> float:
+        """|yaw error| in rad modulo a half turn (0 without a goal yaw or an axis)."""
+        if self.yaw_axis is None or held_xaxis is None:
+            return 0.0
+        x, a = np.asarray(held_xaxis, float), self.yaw_axis
+        angle = abs(np.arctan2(x[0] * a[1] - x[1] * a[0], x[0] * a[0] + x[1] * a[1]))
+        return float(min(angle, np.pi - angle))
+
+    def choose_yaw_axis(self, held_xaxis: np.ndarray, q7: float) -> None:
+        """Aim for the goal's x axis or its opposite (the box looks the same), once: the
+        smaller turn, unless it takes joint 7 (which turns the held object about the
+        downward tool axis, yaw = -q7 + const) within 0.9 rad of its limit. Deciding once
+        keeps a goal 90 degrees off from switching direction from cycle to cycle."""
+        if self.yaw_axis is None or self._yaw_chosen:
+            return
+        self._yaw_chosen = True
+        x = np.asarray(held_xaxis, float)
+        best = None
+        for a in (self.yaw_axis, -self.yaw_axis):
+            turn = float(np.arctan2(x[0] * a[1] - x[1] * a[0], x[0] * a[0] + x[1] * a[1]))
+            cost = abs(turn) + 2.0 * max(0.0, abs(q7 - turn) - 2.0)
+            if best is None or cost < best[0]:
+                best = (cost, a)
+        self.yaw_axis = best[1].copy()
+
+    def update(self, held_position: np.ndarray, elapsed_steps: int = 0,
+               held_xaxis: np.ndarray | None = None) -> str:
+        """Advance the stage from the held object's position (and x axis); returns the
+        stage."""
         p = np.asarray(held_position, float)
         th = self.thresholds
         if self.stage == PRE_PACK and np.linalg.norm(p - self.pre_pack_position) \
-                < th.pre_pack_tolerance:
+                < th.pre_pack_tolerance and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
             self.stage = INSERT
         elif self.stage == INSERT:
             self.insert_steps += max(0, int(elapsed_steps))
@@ -63,7 +100,8 @@ class PackingTask:
 
     def target(self) -> TaskTarget:
         if self.stage == PRE_PACK:
-            return TaskTarget(PRE_PACK, self.pre_pack_position)
+            return TaskTarget(PRE_PACK, self.pre_pack_position, yaw_axis=self.yaw_axis)
         if self.stage == INSERT:
-            return TaskTarget(INSERT, self.pack_position, self.repulsed, self.insert_steps)
-        return TaskTarget(FINE_TUNE, self.pack_position)
+            return TaskTarget(INSERT, self.pack_position, self.repulsed, self.insert_steps,
+                              yaw_axis=self.yaw_axis)
+        return TaskTarget(FINE_TUNE, self.pack_position, yaw_axis=self.yaw_axis)

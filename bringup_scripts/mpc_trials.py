@@ -1,0 +1,216 @@
+#!/usr/bin/env python3
+"""MPC packing trials without ROS: generated scene -> placement planner -> MPC closed loop.
+
+For each scene seed: generate the scene, plan the pack pose and G with the placement planner
+(S = 300, M = 30), then run the MPC (PackingMPC) against the ROS-free emulator in lockstep
+(ClosedLoop: results do not depend on the machine's speed) until FINE-TUNE (the paper's
+success), a force stop, detachment or the time limit. Prints one line per scene (outcome, time
+to the base, max and mean EE force, final distance to the pack pose) and ends with one JSON
+line. Usage:
+
+  mpc_trials.py [--seeds 0-3,7 | --scenes N] [--jobs 2] [--time-limit 20] [--held-mode rigid]
+                [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ros_isolation  # noqa: E402
+
+ros_isolation.isolate_this_process()
+
+import numpy as np  # noqa: E402
+
+from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
+from packitin_mpc.costs import load_weights  # noqa: E402
+from packitin_planner.placement import PlacementPlanner  # noqa: E402
+from packitin_sim.emulator import ControllerConfig, Emulator  # noqa: E402
+from packitin_sim.scene import generate_scene  # noqa: E402
+from packitin_sim.world import World, WorldOptions  # noqa: E402
+
+try:
+    from tqdm import tqdm  # noqa: E402
+except ImportError:  # plain prints instead
+    tqdm = None
+
+
+def parse_seeds(text: str) -> list[int]:
+    seeds = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            low, high = part.split("-")
+            seeds.extend(range(int(low), int(high) + 1))
+        elif part:
+            seeds.append(int(part))
+    return seeds
+
+
+def mpc_options(overrides: list[str], threads: int) -> MPCOptions:
+    """MPCOptions with `name=value` / `thresholds.name=value` overrides."""
+    options = MPCOptions(threads=threads)
+    thresholds = options.thresholds
+    for item in overrides:
+        key, _, value = item.partition("=")
+        target = thresholds if key.startswith("thresholds.") else options
+        name = key.removeprefix("thresholds.")
+        if not hasattr(target, name):
+            raise SystemExit(f"mpc_trials: unknown option {key!r}")
+        kind = type(getattr(target, name))
+        parsed = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+        if target is thresholds:
+            thresholds = dataclasses.replace(thresholds, **{name: parsed})
+        else:
+            options = dataclasses.replace(options, **{name: parsed})
+    return dataclasses.replace(options, thresholds=thresholds)
+
+
+def yaw_error(task, world) -> float:
+    """The held object's yaw error to the goal's, rad (0 when the goal has no yaw)."""
+    if not hasattr(task, "yaw_error"):  # earlier controller versions: no yaw goals
+        return 0.0
+    return task.yaw_error(world.data.xmat[world.held_body].reshape(3, 3)[:, 0])
+
+
+def run_scene(job: dict) -> dict:
+    seed = job["seed"]
+    wall = time.perf_counter()
+    scene = generate_scene(seed)
+    with PlacementPlanner(scene) as planner:
+        placement = planner.plan(seed=job["plan_seed"])
+    pack, G = placement.pack_pos, list(placement.collision_objects)
+    world = World(scene, WorldOptions(held_mode=job["held_mode"]))
+    limit = job["force_limit"] if job["force_limit"] > 0 else math.inf
+    emulator = Emulator(world, ControllerConfig(force_limit=limit))
+    weights = load_weights(job["weights"]) if job["weights"] else None
+    mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"]), weights)
+    if job["no_yaw"]:
+        mpc.set_goal(pack, G)
+    else:
+        mpc.set_goal(pack, G, placement.pack_quat)
+    trace = []
+
+    def on_cycle(plan, e):
+        if job["trace"]:
+            trace.append({"t": round(e.time, 3), "stage": plan.stage,
+                          "held": np.round(plan.held_position, 4).tolist(),
+                          "force": np.round(e.external_force, 2).tolist(),
+                          "cost": round(float(plan.stats.cost), 3),
+                          "yaw_err": round(yaw_error(mpc.task, world), 3),
+                          "q": np.round(world.arm_state()[0], 3).tolist(),
+                          "alpha": plan.stats.step_size,
+                          "reg": float(plan.stats.regularization),
+                          "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
+                                      for n in G}})
+
+    loop = ClosedLoop(emulator, mpc)
+    result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
+    held = mpc.held_position(mpc.full_state(loop.measure()))
+    mpc.optimizer.close()
+    out = {"seed": seed, "outcome": result.outcome, "stage": result.stage,
+           "time_to_base": None if result.reached_fine_tune_at is None
+           else round(result.reached_fine_tune_at, 3),
+           "max_ee_force": round(getattr(result, "max_ee_force", math.nan), 2),  # nan: not kept
+           "mean_ee_force": round(result.mean_ee_force, 3),
+           "final_distance": round(result.final_distance, 4),
+           "height_above_pack": round(float(held[2] - pack[2]), 4),
+           "pack": np.round(pack, 4).tolist(), "G": G, "cycles": result.cycles,
+           "iteration_ms": round(result.mean_iteration_time * 1e3, 1),
+           "wall_s": round(time.perf_counter() - wall, 1)}
+    if job["trace"]:
+        path = Path(job["trace"]) / f"seed_{seed:03d}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({**out, "trace": trace}))
+    return out
+
+
+def line(r: dict) -> str:
+    base = f"{r['time_to_base']:5.2f} s" if r["time_to_base"] is not None else "   -   "
+    return (f"seed {r['seed']:3d}: {r['outcome']:8s} stage {r['stage']:9s} base {base}  "
+            f"max F {r['max_ee_force']:6.1f} N  mean F {r['mean_ee_force']:5.2f} N  "
+            f"dist {100 * r['final_distance']:5.1f} cm  dz {100 * r['height_above_pack']:5.1f} "
+            f"cm  |G| {len(r['G'])}  {r['iteration_ms']:.0f} ms/it  ({r['wall_s']:.0f} s)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="MPC packing trials on generated scenes.")
+    parser.add_argument("--seeds", default="", help="scene seeds, e.g. 0-3,7")
+    parser.add_argument("--scenes", type=int, default=4, help="seeds 0..N-1 (without --seeds)")
+    parser.add_argument("--plan-seed", type=int, default=0, help="placement planner seed")
+    parser.add_argument("--time-limit", type=float, default=20.0, help="s of sim time")
+    parser.add_argument("--held-mode", default="rigid", choices=["rigid", "suction"])
+    parser.add_argument("--force-limit", type=float, default=0.0,
+                        help="N of EE force that stops the robot (0 = off, the paper's sim)")
+    parser.add_argument("--jobs", type=int, default=1, help="scenes run in parallel")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="MPC threads per scene (0: 2 // jobs, at least 1)")
+    parser.add_argument("--weights", default="", help="weights YAML (default: packaged)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="MPCOptions / thresholds.* override (repeatable)")
+    parser.add_argument("--trace", default="", help="write per-cycle traces to this folder")
+    parser.add_argument("--no-yaw", action="store_true",
+                        help="goal without the planner's yaw (position only)")
+    args = parser.parse_args()
+    seeds = parse_seeds(args.seeds) if args.seeds else list(range(args.scenes))
+    if not seeds or args.jobs < 1:
+        raise SystemExit("mpc_trials: no seeds, or --jobs < 1")
+    mpc_options(args.set, 1)  # bad overrides fail before any work
+    threads = args.threads or max(1, 2 // args.jobs)
+    jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
+                 held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
+                 weights=args.weights, set=args.set, trace=args.trace, no_yaw=args.no_yaw)
+            for s in seeds]
+    print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
+          f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
+          flush=True)
+    results = []
+    if args.jobs == 1:
+        iterator = map(run_scene, jobs)
+        pool = None
+    else:
+        pool = multiprocessing.get_context("spawn").Pool(args.jobs)
+        iterator = pool.imap(run_scene, jobs)
+    bar = tqdm(total=len(jobs), unit="scene") if tqdm else None
+    for r in iterator:
+        results.append(r)
+        (bar.write if bar else print)(line(r))
+        if bar:
+            bar.update()
+        else:
+            print(f"  [{len(results)}/{len(jobs)}]", flush=True)
+    if bar:
+        bar.close()
+    if pool is not None:
+        pool.close()
+        pool.join()
+    ok = [r for r in results if r["outcome"] == "success"]
+    times = [r["time_to_base"] for r in ok]
+    summary = {"benchmark": "mpc_trials", "scenes": len(results), "success": len(ok),
+               "outcomes": {o: sum(r["outcome"] == o for r in results)
+                            for o in sorted({r["outcome"] for r in results})},
+               "time_to_base_mean": round(float(np.mean(times)), 2) if times else None,
+               "time_to_base_std": round(float(np.std(times)), 2) if times else None,
+               "final_distance_cm_mean": round(100 * float(np.mean(
+                   [r["final_distance"] for r in results])), 2),
+               "mean_ee_force": round(float(np.mean([r["mean_ee_force"] for r in results])), 3),
+               "max_ee_force": round(max(r["max_ee_force"] for r in results), 2),
+               "overrides": args.set, "weights": args.weights or "default",
+               "goal_yaw": not args.no_yaw,
+               "held_mode": args.held_mode, "time_limit": args.time_limit,
+               "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
+                                                "max_ee_force", "final_distance")}
+                             for r in results]}
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

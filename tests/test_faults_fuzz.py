@@ -374,9 +374,6 @@ def test_malformed_pack_goals_are_all_answered_and_a_valid_one_runs(faults):
     assert w.result(handle, 60.0).status in GOAL_DONE
 
 
-@pytest.mark.xfail(strict=True, reason="packitin_mpc: MpcNode._on_goal takes a pack "
-                   "orientation whose norm is NaN for 'no yaw' (NaN > 1e-6 is False) and "
-                   "accepts the goal, where set_goal would reject a non-finite quaternion")
 def test_a_goal_with_a_nan_orientation_is_rejected(faults):
     goal = dict(malformed_goals())["nan quat"]
     future = faults.watch.action.send_goal_async(goal)
@@ -477,10 +474,6 @@ def test_malformed_scenes_are_refused_and_every_node_keeps_its_model(faults):
     g.watch.result(handle, 60.0)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="packitin_mpc: "
-                   "MpcNode._on_scene catches only ValueError and KeyError; a /scene of many "
-                   "overlapping objects makes the model's mj_forward raise mujoco.FatalError "
-                   "(stack overflow), which kills the MPC process")
 def test_a_scene_of_many_overlapping_objects_is_refused_without_a_crash(faults):
     g = faults
     msg = scene_description(SCENE)

@@ -39,6 +39,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Duration
@@ -319,7 +320,8 @@ class MpcNode(Node):
         try:
             scene = scene_from_description(msg, self.catalogue)
             mpc = PackingMPC(scene, self.options, self.weights)
-        except (ValueError, KeyError) as error:
+        # FatalError: a scene of many overlapping objects overflows MuJoCo's contact stack.
+        except (ValueError, KeyError, mujoco.FatalError) as error:
             self.get_logger().error(f"scene {msg.scene_id!r} refused, keeping the previous "
                                     f"model: {error}")
             return
@@ -427,6 +429,9 @@ class MpcNode(Node):
         if self.informed and self._objects.get() is None:
             return self._reject(f"no object states yet on {self.object_state_topic}")
         position, orientation = from_pose(goal.pack_pose.pose)
+        if not np.all(np.isfinite(orientation)):
+            return self._reject(f"the pack pose's orientation is not finite: "
+                                f"{orientation.tolist()}")
         # The pose's yaw is the planner's (G collides at it); an all-zero quaternion: no yaw.
         orientation = orientation if np.linalg.norm(orientation) > 1e-6 else None
         with self._mpc_lock:

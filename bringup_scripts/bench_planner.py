@@ -5,12 +5,18 @@ Measures, in the same run and on the same generated scene, alternating so that o
 the machine hits both alike:
   raw_rollout   `mujoco.rollout` of the same S x M steps from the same initial states, on the
                 same physics (the planner's model without its contact sensors), persistent
-                thread pool, preallocated outputs: the floor nothing can beat;
-  plan          PlacementPlanner.plan(): pre-settle, sampling, the rollout (M + 1 steps, contact
-                sensors for the lasting penetrations), costs, G;
+                thread pool, preallocated outputs, the planner's chunk size: the floor nothing
+                can beat with this physics;
+  no_solver     the same rollout with the constraint solver doing no iterations (contacts are
+                found, not resolved): what collision detection and constraint set-up alone
+                cost, near the floor of any solver setting;
+  plan          PlacementPlanner.plan(): pre-settle, sampling, the rollout (M steps), the probe
+                step for the lasting penetrations, costs, G;
   service       (unless --no-node) /plan_placement of the planner node run as its own process,
                 as a client sees it.
-Ends with one JSON line. Usage: bench_planner.py [--seed 0] [--samples 300] [--steps 30]
+The machine's load average is printed with the figures: other processes on the same cores slow
+all three alike, so compare ratios. Ends with one JSON line.
+Usage: bench_planner.py [--seed 0] [--samples 300] [--steps 30]
 """
 
 from __future__ import annotations
@@ -33,7 +39,11 @@ import mujoco.rollout  # noqa: E402
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 
-from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
+from packitin_planner.placement import (  # noqa: E402
+    ROLLOUT_CHUNK_SIZE,
+    PlacementPlanner,
+    PlannerSettings,
+)
 from packitin_sim.catalogue import add_object  # noqa: E402
 from packitin_sim.scene import build_scene_spec, generate_scene  # noqa: E402
 
@@ -48,6 +58,7 @@ def plain_model(planner: PlacementPlanner) -> mujoco.MjModel:
     add_object(spec, planner.object_spec, planner.object_name)
     model = spec.compile()
     model.opt.jacobian = planner.model.opt.jacobian
+    model.opt.tolerance = planner.model.opt.tolerance
     assert (model.nq, model.nv) == (planner.model.nq, planner.model.nv)
     return model
 
@@ -134,13 +145,16 @@ def main() -> None:
     states = np.empty((args.samples, args.steps, nstate))
     sensors = np.empty((args.samples, args.steps, 0))
     warmstart = np.zeros((args.samples, model.nv))
+    no_solver = plain_model(planner)
+    no_solver.opt.iterations = 0
     rollout = mujoco.rollout.Rollout(nthread=args.threads)
     thread_data = [mujoco.MjData(model) for _ in range(max(1, args.threads))]
 
-    def raw() -> float:
+    def raw(physics: mujoco.MjModel = model) -> float:
         begin = time.perf_counter()
-        rollout.rollout(model, thread_data, initial, nstep=args.steps,
-                        initial_warmstart=warmstart, state=states, sensordata=sensors)
+        rollout.rollout(physics, thread_data, initial, nstep=args.steps,
+                        initial_warmstart=warmstart, state=states, sensordata=sensors,
+                        chunk_size=ROLLOUT_CHUNK_SIZE)
         return time.perf_counter() - begin
 
     def plan() -> float:
@@ -148,26 +162,32 @@ def main() -> None:
         planner.plan(seed=args.seed)
         return time.perf_counter() - begin
 
-    raw(), plan()  # warm-up: first-touch allocations
-    raw_times, plan_times = [], []
+    raw(), raw(no_solver), plan()  # warm-up: first-touch allocations
+    raw_times, plan_times, floor_times = [], [], []
+    load_start = os.getloadavg()[0]
     cpu_start = time.process_time()
     wall_start = time.perf_counter()
     for _ in range(args.repeats):
         raw_times.append(raw())
         plan_times.append(plan())
+        floor_times.append(raw(no_solver))
     busy = (time.process_time() - cpu_start) / (time.perf_counter() - wall_start)
+    load_end = os.getloadavg()[0]
     result = planner.plan(seed=args.seed)
     raw_s, plan_s = statistics.median(raw_times), statistics.median(plan_times)
+    floor_s = statistics.median(floor_times)
     steps = args.samples * args.steps
+    us_per_step = raw_s * 1e6 / steps * max(1, args.threads)
     print(f"scene {scene.scene_id}: {len(scene.placed_objects)} objects, nv {model.nv}, "
           f"S={args.samples} M={args.steps}, {args.threads} threads, "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+          f"load average {load_start:.2f} -> {load_end:.2f} on {os.cpu_count()} cores")
     print(f"raw mujoco.rollout      {raw_s * 1e3:7.1f} ms (median of {args.repeats}, min "
-          f"{min(raw_times) * 1e3:.1f}); {raw_s * 1e6 / steps * max(1, args.threads):.0f} us "
-          f"per step per thread")
+          f"{min(raw_times) * 1e3:.1f}); {us_per_step:.0f} us per step per thread")
     print(f"plan                    {plan_s * 1e3:7.1f} ms (median of {args.repeats}, min "
           f"{min(plan_times) * 1e3:.1f})")
     print(f"plan / raw rollout      {plan_s / raw_s:7.3f}")
+    print(f"rollout, no solver its  {floor_s * 1e3:7.1f} ms (median; min "
+          f"{min(floor_times) * 1e3:.1f}): near the floor of any solver setting")
     print(f"this process used {busy:.2f} cores while timing (of {args.threads or 1} asked)")
     print(f"best sample: J={result.cost:.4f}, G={result.collision_objects}")
     service = []
@@ -182,6 +202,10 @@ def main() -> None:
         "settle_steps": args.steps, "threads": args.threads,
         "plan_s": round(plan_s, 4), "raw_rollout_s": round(raw_s, 4),
         "plan_vs_raw_rollout": round(plan_s / raw_s, 3),
+        "plan_min_s": round(min(plan_times), 4), "raw_rollout_min_s": round(min(raw_times), 4),
+        "raw_us_per_step_per_thread": round(us_per_step, 1),
+        "no_solver_rollout_s": round(floor_s, 4),
+        "load_average_start": round(load_start, 2),
         "service_s": round(statistics.median(service), 4) if service else None,
         "cores_used": round(busy, 2), "load_average": round(os.getloadavg()[0], 2),
         "goal_plan_s": GOAL_PLAN_S, "goal_ratio": GOAL_RATIO,

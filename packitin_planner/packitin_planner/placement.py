@@ -25,10 +25,12 @@ Choices the paper leaves open, made here:
   centre at floor + height / 2. All other objects start at rest.
 - K counts pairs of bodies (object-object, object-container) whose deepest contact still
   penetrates more than `penetration_threshold` after the M steps. It is measured by contact
-  sensors in the planner's model (reduce="mindist"), so it comes out of the same threaded rollout;
-  the rollout runs M + 1 steps because a sensor row is computed at the state before its step, and
-  row M is the configuration after M steps. Pairs, not contact points: a box resting on a box
-  makes up to 8 contact points, and one bad pair must not count as eight.
+  sensors in the planner's model (reduce="mindist") in a threaded probe rollout of one step from
+  the settled states: a sensor row is computed at the state before its step, and contacts do not
+  depend on the solve, so the probe does no solver iterations and gives exactly the row an
+  (M + 1)-th full step would, at under half its cost. The M steps run with sensors disabled.
+  Pairs, not contact points: a box resting on a box makes up to 8 contact points, and one bad
+  pair must not count as eight.
 - G: the placed objects with a contact of negative distance to the object to pack at the
   sampled pose (mj_fwdPosition on the pre-settled state), as in Algorithm 1 line 11.
 - The pose returned is the best sample's settled x, y and yaw, upright, at floor + height / 2
@@ -41,12 +43,19 @@ Choices the paper leaves open, made here:
   each sample's rollout is independent of the others and of which thread ran it.
 - Physics: build_scene_spec's contact model (elliptic cones, impratio 10, condim 4; the world
   model of the emulator and the nominal models are built the same way), no ground plane, sparse
-  constraint Jacobians (see _build_model). Pyramidal cones were only 15 % faster here and
-  ranked samples worse; capping solver iterations was 1.5-2x faster and ranked worse still.
+  constraint Jacobians (see _build_model). On generated scenes a step costs about 110 us on one
+  core, three quarters of it in the solver; with no solver iterations at all it still costs 40 us
+  (collisions, constraint set-up). Cheaper settings changed the chosen sample, on 10 generated
+  scenes, sometimes to one that has lasting penetrations under these settings (the MPC's):
+  MuJoCo's default contact model (pyramidal, condim 3, impratio 1) was 1.5x faster and changed
+  5 choices, 2 of them to such a sample; impratio 1 was 1.3x faster (3 changed, 1 such);
+  iteration caps of 4 to 6 1.2x (4 to 6 changed, 1 such). Only the solver tolerance is relaxed
+  (SOLVER_TOLERANCE): it changed nothing beyond floating-point noise.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -66,6 +75,12 @@ STRATEGIES = (STRATEGY_PHYSICS_INFORMED, STRATEGY_RANDOM)
 
 # Where the object to pack waits in the model's qpos0 (every rollout teleports it anyway).
 _PARKING_HEIGHT = 1.0  # m above the container floor
+# Samples per rollout job. Samples differ in cost (1.7-5.3 ms on one core), and mujoco.rollout's
+# default of S / 20 per job left a thread idle for 1-3 % of a plan; with 2 the loss is 0.1 %.
+ROLLOUT_CHUNK_SIZE = 2
+# Newton's stopping tolerance (MuJoCo's default 1e-8): 7 % fewer instructions per plan, and on 10
+# generated scenes the same choices, with costs and K within the rounding noise of a dense Jacobian.
+SOLVER_TOLERANCE = 1e-5
 
 Pose = tuple[Sequence[float], Sequence[float]]  # (pos xyz, quat wxyz), world frame
 
@@ -206,6 +221,13 @@ class PlacementPlanner:
         self._state_quat = qpos_offset + self._qpos_adr[:, None] + 3 + np.arange(4)
         self._object_geom = m.body(self.object_name).geomadr[0]
 
+        # The M steps run without sensors (they do not act on the physics); K is read by a probe
+        # step at the settled states whose solve is discarded, so it does no solver iterations.
+        self._step_model = copy.copy(m)
+        self._step_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        self._probe_model = copy.copy(m)
+        self._probe_model.opt.iterations = 0
+
         self._threads = int(self.settings.threads)
         self._owns_rollout = rollout is None
         self._rollout = rollout or mujoco.rollout.Rollout(nthread=self._threads)
@@ -255,6 +277,7 @@ class PlacementPlanner:
         # dofs), and MuJoCo's automatic choice (dense below 60 dofs) was 1.5x slower here, with
         # the same sample ranking (Spearman 0.98 against dense on generated scenes).
         model.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+        model.opt.tolerance = SOLVER_TOLERANCE
         return model
 
     def _check_fits(self) -> None:
@@ -306,8 +329,8 @@ class PlacementPlanner:
         mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         steps = int(self.settings.presettle_steps)
         if steps > 0:
-            settled, _ = self._rollout.rollout(m, self._thread_data, state[None], nstep=steps,
-                                               initial_warmstart=np.zeros((1, m.nv)))
+            settled, _ = self._rollout.rollout(self._step_model, self._thread_data, state[None],
+                                               nstep=steps, initial_warmstart=np.zeros((1, m.nv)))
             mujoco.mj_setState(m, d, settled[0, -1], mujoco.mjtState.mjSTATE_FULLPHYSICS)
             d.qvel[:] = 0.0
             d.time = 0.0
@@ -338,12 +361,18 @@ class PlacementPlanner:
     def _evaluate(self, start: np.ndarray, positions: np.ndarray, quats: np.ndarray,
                   steps: int) -> Evaluation:
         count = len(np.atleast_2d(positions))
-        initial, warmstart, states, sensors = self._batch_buffers(count, steps)
+        initial, warmstart, states, sensors, settled, probe_states, probe_sensors = (
+            self._batch_buffers(count, steps))
         self.teleported(start, positions, quats, out=initial)
-        # M + 1 steps: sensor row M is computed at the configuration after M steps (see module).
-        self._rollout.rollout(self.model, self._thread_data, initial, nstep=steps + 1,
-                              initial_warmstart=warmstart, state=states, sensordata=sensors)
-        settled = states[:, steps - 1]
+        self._rollout.rollout(self._step_model, self._thread_data, initial, nstep=steps,
+                              initial_warmstart=warmstart, state=states, sensordata=sensors,
+                              chunk_size=ROLLOUT_CHUNK_SIZE)
+        settled[:] = states[:, -1]
+        # A sensor row is computed at the state before its step: the probe's row 0 is the
+        # settled configuration (see module).
+        self._rollout.rollout(self._probe_model, self._thread_data, settled, nstep=1,
+                              initial_warmstart=warmstart, state=probe_states,
+                              sensordata=probe_sensors, chunk_size=ROLLOUT_CHUNK_SIZE)
         settled_positions = settled[:, self._state_pos]  # (S, n_bodies, 3)
         settled_quats = settled[:, self._state_quat]
         moved = settled_positions - initial[:, self._state_pos]  # (S, n_bodies, 3)
@@ -352,7 +381,7 @@ class PlacementPlanner:
         moved[:, -1, 2] = np.maximum(moved[:, -1, 2], 0.0)
         weighted = moved * np.asarray(self.settings.weights)
         displacement = np.linalg.norm(weighted, axis=2).sum(axis=1)
-        pairs = sensors[:, steps].reshape(count, -1, 2)  # (found, deepest distance) per pair
+        pairs = probe_sensors[:, 0].reshape(count, -1, 2)  # (found, deepest distance) per pair
         penetrating = (pairs[:, :, 0] > 0) & (
             pairs[:, :, 1] < -self.settings.penetration_threshold)
         lasting = penetrating.sum(axis=1)
@@ -395,8 +424,11 @@ class PlacementPlanner:
             self._buffers[key] = (
                 np.empty((count, self._nstate)),
                 np.zeros((count, self.model.nv)),  # qacc warm-start: zero for every sample
-                np.empty((count, steps + 1, self._nstate)),
-                np.empty((count, steps + 1, self.model.nsensordata)),
+                np.empty((count, steps, self._nstate)),
+                np.empty((count, steps, self.model.nsensordata)),  # not computed: sensors off
+                np.empty((count, self._nstate)),  # settled states, contiguous for the probe
+                np.empty((count, 1, self._nstate)),
+                np.empty((count, 1, self.model.nsensordata)),
             )
         return self._buffers[key]
 

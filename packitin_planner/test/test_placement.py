@@ -172,6 +172,27 @@ def test_a_penetration_that_physics_has_not_resolved_costs_beta(full_planner):
     assert one_step.costs[0] >= full_planner.settings.beta
 
 
+def test_k_and_the_settled_poses_are_those_of_one_plain_rollout(full_planner):
+    # The planner steps without sensors and reads K from a probe step that does no solver
+    # iterations; both must give exactly what M + 1 full steps with sensors give.
+    steps, count = 5, 8
+    positions, quats, _ = full_planner.sample_poses(count, np.random.default_rng(11))
+    initial = full_planner.teleported(full_planner.start_state(None), positions, quats)
+    model = full_planner.model
+    states, sensors = mujoco.rollout.rollout(model, mujoco.MjData(model), initial,
+                                             nstep=steps + 1,
+                                             initial_warmstart=np.zeros((count, model.nv)))
+    pairs = sensors[:, steps].reshape(count, -1, 2)
+    threshold = full_planner.settings.penetration_threshold
+    expected = ((pairs[:, :, 0] > 0) & (pairs[:, :, 1] < -threshold)).sum(axis=1)
+    evaluation = full_planner.evaluate(None, positions, quats, settle_steps=steps)
+    assert expected.any()  # after 5 steps some samples still penetrate
+    np.testing.assert_array_equal(evaluation.lasting_penetrations, expected)
+    qpos = states[:, steps - 1, 1:1 + model.nq]
+    adr = model.joint(f"{full_planner.object_name}_joint").qposadr[0]
+    np.testing.assert_array_equal(evaluation.settled_positions[:, -1], qpos[:, adr:adr + 3])
+
+
 def test_another_catalogue_object_can_be_packed():
     scene = hand_built_scene(AROUND_THE_WALLS, "pack_a_can")
     with PlacementPlanner(scene, object_to_pack=CATALOGUE.get("sweetcorn_can")) as planner:

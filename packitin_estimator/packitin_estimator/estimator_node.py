@@ -41,7 +41,6 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
@@ -61,6 +60,8 @@ from packitin_msgs.msg import (
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import (
+    LATCHED,
+    SENSOR,
     declare,
     declare_pose_topics,
     from_time,
@@ -71,12 +72,7 @@ from packitin_sim.ros_util import (
 )
 from packitin_sim.scene_msg import scene_from_description
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 # Sensor streams: best effort is compatible with reliable and best-effort publishers alike
-# (vrpn_mocap publishes best effort).
-SENSOR = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
-                    reliability=ReliabilityPolicy.BEST_EFFORT)
 WORLD_FRAME = "world"
 
 

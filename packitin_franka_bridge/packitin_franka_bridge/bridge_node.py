@@ -35,7 +35,6 @@ from geometry_msgs.msg import PoseArray, PoseStamped, WrenchStamped
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import SetBool, Trigger
@@ -59,6 +58,8 @@ from packitin_msgs.srv import SetPump
 from packitin_sim import panda
 from packitin_sim.mocap import PoseError
 from packitin_sim.ros_util import (
+    LATCHED,
+    SENSOR,
     declare,
     declare_pose_topics,
     from_pose,
@@ -71,11 +72,6 @@ from packitin_sim.ros_util import (
     to_time,
 )
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
-# Best effort subscribers match reliable and best-effort publishers (vrpn_mocap) alike.
-SENSOR = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
-                    reliability=ReliabilityPolicy.BEST_EFFORT)
 BACKENDS = ("trigger", "set_bool", "none")
 # Exceptions a malformed message can raise in conversion; anything else is a bug.
 BAD_INPUT = (ValueError, TypeError, IndexError, KeyError, OverflowError, AttributeError)

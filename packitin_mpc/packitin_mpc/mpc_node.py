@@ -48,7 +48,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -67,14 +67,17 @@ from packitin_msgs.msg import (
 )
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import declare, from_pose, from_time, run_node, set_stamp
+from packitin_sim.ros_util import (
+    LATCHED,
+    SENSOR,
+    declare,
+    from_pose,
+    from_time,
+    run_node,
+    set_stamp,
+)
 from packitin_sim.scene_msg import scene_from_description
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
-# Sensor streams: best effort matches reliable and best-effort publishers alike.
-SENSOR = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
-                    reliability=ReliabilityPolicy.BEST_EFFORT)
 NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                     reliability=ReliabilityPolicy.BEST_EFFORT)  # polled streams
 WORLD_FRAMES = ("", "world")

@@ -24,7 +24,6 @@ from geometry_msgs.msg import Point
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -39,12 +38,10 @@ from packitin_planner.placement import (
     PlanningInputError,
 )
 from packitin_sim.catalogue import ObjectSpec, load_catalogue
-from packitin_sim.ros_util import declare, run_node, set_pose, to_pose
+from packitin_sim.ros_util import LATCHED, declare, run_node, set_pose, to_pose
 from packitin_sim.scene import Scene
 from packitin_sim.scene_msg import poses_from_states, scene_from_description
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 STATE_TOPICS = {"estimator": "/estimator/objects", "ground_truth": "/ground_truth/objects"}
 STRATEGY_NAMES = {PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED: STRATEGY_PHYSICS_INFORMED,
                   PlanPlacement.Request.STRATEGY_RANDOM: STRATEGY_RANDOM}

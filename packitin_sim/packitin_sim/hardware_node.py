@@ -22,7 +22,6 @@ import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -45,6 +44,7 @@ from packitin_sim.emulator import ControllerConfig, Emulator, Rate
 from packitin_sim.mocap import MocapSystem, default_camera_positions
 from packitin_sim.render import render_png
 from packitin_sim.ros_util import (
+    LATCHED,
     declare,
     from_time,
     run_node,
@@ -57,8 +57,6 @@ from packitin_sim.ros_util import (
 from packitin_sim.scene import Scene, generate_scene
 from packitin_sim.world import Mismatch, SuctionLimits, World, WorldOptions
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 WORLD_FRAME = "world"
 
 

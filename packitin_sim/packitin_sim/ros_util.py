@@ -7,6 +7,15 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# Latched topics (/scene, /mpc/status, markers): late subscribers get the last message.
+LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     reliability=ReliabilityPolicy.RELIABLE)
+# High-rate sensor streams: a best-effort subscriber matches reliable and best-effort
+# publishers alike (drivers differ), and never stalls a publisher.
+SENSOR = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                    reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 def declare(node: Node, name: str, default, description: str, *, read_only: bool = False,

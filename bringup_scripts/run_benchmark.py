@@ -17,7 +17,8 @@ failure, object detached.
 Writes DIR/results.json (per trial, and per method under methods.<name>), DIR/results.md (our
 table beside the paper's), DIR/failure_metrics.png (box plots of M_pos, M_rot and M_per for
 successful and failed trials, like the paper's failure-mode figure) and with --bags a bag per
-trial in DIR/bags. Ends with one JSON line: the success count of each method.
+trial in DIR/bags; DIR/trials.jsonl gets a line per trial as it ends. Ends with one JSON
+line: the success count of each method.
 """
 
 from __future__ import annotations
@@ -333,9 +334,14 @@ def main(argv: list[str] | None = None) -> int:
     lock = threading.Lock()
     bar = tqdm(total=len(trials), desc="trials", unit="trial", disable=None)
 
+    partial = args.out / "trials.jsonl"  # one line per finished trial: an interrupted run
+    partial.write_text("")                # keeps what it measured
+
     def on_done(t: Trial, result: dict) -> None:
         with lock:
             results.append(result)
+            with partial.open("a") as f:
+                f.write(json.dumps(result) + "\n")
             bar.update()
             done = [r for r in results if r["outcome"] == "success"]
             bar.set_postfix_str(f"{len(done)} packed")

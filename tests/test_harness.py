@@ -75,5 +75,5 @@ def test_stop_returns_the_exit_code_of_a_clean_shutdown(tmp_path):
         processes.start("sleeper", [sys.executable, "-c",
                                     "import time\ntry:\n time.sleep(60)\n"
                                     "except KeyboardInterrupt:\n raise SystemExit(3)"])
-        time.sleep(0.5)
-        assert processes.stop("sleeper", signal.SIGINT) == 3
+        time.sleep(2.0)  # past the interpreter's start-up, into the try block
+        assert processes.stop("sleeper", signal.SIGINT, timeout=15.0) == 3

@@ -77,7 +77,8 @@ class NodeProcesses:
         log = open(self.log_dir / f"{name}.log", "wb")
         proc = subprocess.Popen(
             argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True)  # own process group: children die with it
+            start_new_session=True,  # own process group: children die with it
+            preexec_fn=_default_stop_signals)
         log.close()
         self._procs[name] = proc
         return proc
@@ -127,6 +128,14 @@ class NodeProcesses:
 
     def __exit__(self, *exc) -> None:
         self.stop_all()
+
+
+def _default_stop_signals() -> None:
+    """In the child: SIGINT and SIGTERM back to their defaults. A shell running us in the
+    background (`cmd &`) starts us with SIGINT ignored, which children inherit; a node that
+    ignores SIGINT cannot shut down cleanly (a recorder would not close its bag)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

@@ -34,7 +34,8 @@ def fail(message: str, code: int = 1) -> None:
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
-    parser.add_argument("--seed", type=int, default=0, help="generated scene")
+    parser.add_argument("--seed", type=int, default=6,
+                        help="generated scene (6: one the system packs; see README, Benchmarks)")
     parser.add_argument("--profile", default="ideal", help="ideal | realistic (profiles.yaml)")
     parser.add_argument("--method", default="packitin",
                         help="packitin | uninformed_physics | uninformed_pose")
@@ -111,7 +112,11 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 runner.close()
                 runner = None
-            processes.stop_all(timeout=10.0)  # SIGINT: the recorder closes the bag
+            # The goal's last status and hold trajectory were published with its result; give
+            # the recorder time to take them in (it lagged under load, and a bag without
+            # them says the run never ended). Then SIGINT: the recorder closes the bag.
+            time.sleep(RECORDER_DRAIN)
+            processes.stop_all(timeout=10.0)
     finally:
         rclpy.try_shutdown()
     run_time = time.monotonic() - started
@@ -139,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
           + f", logs {out / 'logs'}")
     (out / "result.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
     return 0 if success else 1
+
+
+RECORDER_DRAIN = 1.0  # s
 
 
 def _pack(runner, args, plan, stop):

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
 from packitin_mpc.costs import load_weights  # noqa: E402
-from packitin_planner.placement import PlacementPlanner  # noqa: E402
+from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
 from packitin_sim.emulator import ControllerConfig, Emulator  # noqa: E402
 from packitin_sim.scene import generate_scene  # noqa: E402
 from packitin_sim.world import World, WorldOptions  # noqa: E402
@@ -74,6 +74,18 @@ def mpc_options(overrides: list[str], threads: int) -> MPCOptions:
     return dataclasses.replace(options, thresholds=thresholds)
 
 
+def planner_settings(overrides: list[str]) -> PlannerSettings:
+    """PlannerSettings with `name=value` overrides (numbers)."""
+    settings = PlannerSettings()
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if not hasattr(settings, key):
+            raise SystemExit(f"mpc_trials: unknown planner setting {key!r}")
+        kind = type(getattr(settings, key))
+        settings = dataclasses.replace(settings, **{key: kind(value)})
+    return settings
+
+
 def yaw_error(task, world) -> float:
     """The held object's yaw error to the goal's, rad (0 when the goal has no yaw)."""
     if not hasattr(task, "yaw_error"):  # earlier controller versions: no yaw goals
@@ -85,7 +97,7 @@ def run_scene(job: dict) -> dict:
     seed = job["seed"]
     wall = time.perf_counter()
     scene = generate_scene(seed)
-    with PlacementPlanner(scene) as planner:
+    with PlacementPlanner(scene, planner_settings(job["planner_set"])) as planner:
         placement = planner.plan(seed=job["plan_seed"])
     pack, G = placement.pack_pos, list(placement.collision_objects)
     world = World(scene, WorldOptions(held_mode=job["held_mode"]))
@@ -156,6 +168,8 @@ def main() -> None:
     parser.add_argument("--weights", default="", help="weights YAML (default: packaged)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="MPCOptions / thresholds.* override (repeatable)")
+    parser.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="PlannerSettings override, e.g. object_padding=0.006 (repeatable)")
     parser.add_argument("--trace", default="", help="write per-cycle traces to this folder")
     parser.add_argument("--no-yaw", action="store_true",
                         help="goal without the planner's yaw (position only)")
@@ -164,10 +178,12 @@ def main() -> None:
     if not seeds or args.jobs < 1:
         raise SystemExit("mpc_trials: no seeds, or --jobs < 1")
     mpc_options(args.set, 1)  # bad overrides fail before any work
+    planner_settings(args.planner_set)
     threads = args.threads or max(1, 2 // args.jobs)
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
-                 weights=args.weights, set=args.set, trace=args.trace, no_yaw=args.no_yaw)
+                 weights=args.weights, set=args.set, planner_set=args.planner_set,
+                 trace=args.trace, no_yaw=args.no_yaw)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -203,7 +219,8 @@ def main() -> None:
                    [r["final_distance"] for r in results])), 2),
                "mean_ee_force": round(float(np.mean([r["mean_ee_force"] for r in results])), 3),
                "max_ee_force": round(max(r["max_ee_force"] for r in results), 2),
-               "overrides": args.set, "weights": args.weights or "default",
+               "overrides": args.set, "planner_overrides": args.planner_set,
+               "weights": args.weights or "default",
                "goal_yaw": not args.no_yaw,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",

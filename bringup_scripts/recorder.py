@@ -14,11 +14,18 @@ Design:
 - Kill-safety: every --flush-period seconds (and once at start) the bag is checkpointed: the
   pending MCAP chunk is appended to the data section, then a summary, footer and metadata.yaml
   with the counts so far are written (Writer.close() on a file kept open); the next checkpoint
-  truncates that summary and appends the next chunk in its place. A SIGKILL leaves the bag of
-  the last checkpoint, which rosbags and mcap read as-is. If the kill hit a checkpoint (torn
-  summary, or metadata.yaml not matching the .mcap), recover_bag() (used by replay.py) reads
-  the complete records with mcap's StreamReader and rewrites a closed bag <bag>_recovered.
-  SIGINT/SIGTERM close the bag cleanly (last chunk, summary, footer, final metadata.yaml).
+  truncates that summary and appends the next chunk in its place. The .mcap only ever grows by
+  appending at the end of its data section, so whatever a kill leaves is either the complete
+  bag of the last checkpoint (rosbags and mcap read it as-is) or that data section followed by
+  a torn tail without a valid footer. Every chunk goes to the end of the data section, also
+  the ones rosbags closes by itself when a chunk passes 1 MiB between two checkpoints (those
+  were once appended after the checkpoint's footer and then cut off by the next checkpoint
+  while the summary still indexed them: a bag that looked complete but read back truncated).
+  bag_is_complete() accepts only a footer whose summary matches metadata.yaml and indexes
+  chunks inside the data section; anything else is recovered by recover_bag() (used by
+  replay.py), which reads the complete records with mcap's StreamReader and rewrites a closed
+  bag <bag>_recovered. SIGINT/SIGTERM close the bag cleanly (last chunk, summary, footer,
+  final metadata.yaml).
 """
 
 from __future__ import annotations
@@ -190,10 +197,32 @@ class BagRecorder:
         self.connections: dict[str, object] = {}
         self.lock = threading.Lock()
         self.closed = False
-        self._data_end: int | None = None  # where the data section ends (last checkpoint)
-        self._checkpointed = False
+        self._data_end: int | None = None  # where the data section ends
+        self._summary_written = False  # a summary + footer follow the data section
         self.writer.open()
+        self._take_over_chunk_writing()
         self.flush()  # an empty but complete bag (custom_data included) from the start
+
+    def _take_over_chunk_writing(self) -> None:
+        """Make every chunk, whoever closes it, go to the end of the data section.
+
+        rosbags' McapWriter.write() closes a chunk by itself once it passes 1 MiB, writing it
+        at the file's current position: after a checkpoint that is behind the footer, where the
+        next checkpoint would cut it off. Wrapped, close_chunk() first truncates the last
+        checkpoint's summary (the file then has no footer until the next checkpoint: a kill in
+        between leaves a torn bag that recover_bag() reads up to its last complete chunk).
+        """
+        storage = self.writer.storage
+        storage.bio = _KeepOpen(storage.bio)
+        close_chunk = storage.close_chunk
+
+        def close_chunk_at_data_end() -> None:
+            self._truncate_to_data_end()
+            self._summary_written = False
+            close_chunk()
+            self._data_end = storage.bio.tell()
+
+        storage.close_chunk = close_chunk_at_data_end
 
     def add_topic(self, topic: str, msgtype: str, offered_qos: list[Qos] = (),
                   msgdef: str | None = None, rihs01: str | None = None) -> bool:
@@ -219,31 +248,36 @@ class BagRecorder:
 
         The pending chunk is written at the end of the data section, followed by a summary,
         a footer and an updated metadata.yaml (Writer.close() run on a file that is not really
-        closed). The next checkpoint truncates that summary and appends the next chunk there.
-        A SIGKILL at any time but during a checkpoint leaves a bag that rosbags and mcap read
-        as-is; a kill during one is handled by recover_bag().
+        closed). The next checkpoint (or a chunk rosbags closes by itself at 1 MiB) truncates
+        that summary and appends the next chunk there. A SIGKILL at any time but during a
+        checkpoint (or between such a chunk and the next checkpoint) leaves a bag that rosbags
+        and mcap read as-is; otherwise the file is the data section and a torn tail, which
+        bag_is_complete() rejects and recover_bag() reads up to its last complete chunk.
         """
         with self.lock:
             if self.closed:
                 return
             storage = self.writer.storage
-            if not storage.chunk.bio.tell() and self._checkpointed:
-                return  # nothing new since the last checkpoint
-            if not isinstance(storage.bio, _KeepOpen):
-                storage.bio = _KeepOpen(storage.bio)
             bio = storage.bio
-            if self._data_end is not None:
-                bio.seek(self._data_end)
-                bio.truncate()
+            if not storage.chunk.bio.tell() and self._summary_written:
+                return  # nothing new since the last checkpoint
+            self._truncate_to_data_end()
             if storage.chunk.bio.tell():
-                storage.close_chunk()
+                storage.close_chunk()  # at the end of the data section; sets _data_end
             self._data_end = bio.tell()
             self.writer.close()  # summary + footer + metadata.yaml; _KeepOpen ignores close()
             self.writer.storage = storage
             bio.flush()
             if fsync:
                 os.fsync(bio.fileno())
-            self._checkpointed = True
+            self._summary_written = True
+
+    def _truncate_to_data_end(self) -> None:
+        """Drop whatever follows the data section (the last checkpoint's summary)."""
+        bio = self.writer.storage.bio
+        if self._data_end is not None:
+            bio.seek(self._data_end)
+            bio.truncate()
 
     def counts(self) -> dict[str, int]:
         with self.lock:
@@ -254,12 +288,9 @@ class BagRecorder:
             if not self.closed:
                 self.closed = True
                 storage = self.writer.storage
-                if self._data_end is not None:  # drop the last checkpoint's summary
-                    storage.bio.seek(self._data_end)
-                    storage.bio.truncate()
+                self._truncate_to_data_end()  # drop the last checkpoint's summary
                 self.writer.close()
-                if isinstance(storage.bio, _KeepOpen):
-                    storage.bio.really_close()
+                storage.bio.really_close()
 
 
 def _read_custom_data(bag: Path) -> dict[str, str]:
@@ -274,30 +305,54 @@ def _read_custom_data(bag: Path) -> dict[str, str]:
 
 
 def bag_is_complete(bag: Path | str) -> bool:
-    """True if metadata.yaml is final and the .mcap ends with its footer magic."""
+    """True if metadata.yaml is final and matches a .mcap that ends with a valid summary.
+
+    Checked: the footer magic, a summary that parses, its statistics agreeing with
+    metadata.yaml (total and per topic), and every indexed chunk starting with a chunk record
+    inside the data section (so a summary can never point past a truncated end).
+    """
     bag = Path(bag)
     meta = bag / "metadata.yaml"
     if not meta.exists():
         return False
     try:
         info = YAML(typ="safe").load(meta.read_text())["rosbag2_bagfile_information"]
+        topic_counts = {t["topic_metadata"]["name"]: t["message_count"]
+                        for t in info.get("topics_with_message_count") or []}
     except Exception:
         return False
     for name in info.get("relative_file_paths", []):
         path = bag / Path(name).name
-        if not path.exists() or path.stat().st_size < 8:
+        if not path.exists() or path.stat().st_size < 8 + 37:
             return False
         with path.open("rb") as f:
-            f.seek(-8, os.SEEK_END)
-            if f.read() != b"\x89MCAP0\r\n":
+            f.seek(-37, os.SEEK_END)  # footer record (1 + 8 + 20 bytes) and magic
+            footer = f.read()
+            if footer[:9] != b"\x02\x14" + bytes(7) or footer[-8:] != b"\x89MCAP0\r\n":
                 return False
+            summary_start = int.from_bytes(footer[9:17], "little")
             try:  # killed between writing the summary and metadata.yaml?
                 from mcap.reader import make_reader
                 f.seek(0)
-                stats = make_reader(f).get_summary().statistics
+                summary = make_reader(f).get_summary()
+                stats = summary.statistics
+                if stats is None or stats.message_count != info.get("message_count"):
+                    return False
+                per_topic = {}
+                for cid, count in stats.channel_message_counts.items():
+                    topic = summary.channels[cid].topic
+                    per_topic[topic] = per_topic.get(topic, 0) + count
+                if {t: c for t, c in per_topic.items() if c} != \
+                        {t: c for t, c in topic_counts.items() if c}:
+                    return False
+                end = summary_start or path.stat().st_size - 37
+                for chunk in summary.chunk_indexes:
+                    if chunk.chunk_start_offset + chunk.chunk_length > end:
+                        return False
+                    f.seek(chunk.chunk_start_offset)
+                    if f.read(1) != b"\x06":
+                        return False
             except Exception:
-                return False
-            if stats is None or stats.message_count != info.get("message_count"):
                 return False
     return True
 

@@ -7,6 +7,8 @@ ROS_DOMAIN_ID so parallel runs (tests, benchmark workers) never see each other.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import os
 import random
 import signal
@@ -78,7 +80,7 @@ class NodeProcesses:
         proc = subprocess.Popen(
             argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,  # own process group: children die with it
-            preexec_fn=_default_stop_signals)
+            preexec_fn=functools.partial(_prepare_child, os.getpid()))
         log.close()
         self._procs[name] = proc
         return proc
@@ -130,12 +132,39 @@ class NodeProcesses:
         self.stop_all()
 
 
-def _default_stop_signals() -> None:
-    """In the child: SIGINT and SIGTERM back to their defaults. A shell running us in the
-    background (`cmd &`) starts us with SIGINT ignored, which children inherit; a node that
-    ignores SIGINT cannot shut down cleanly (a recorder would not close its bag)."""
+def _prepare_child(parent_pid: int) -> None:
+    """In the child, before exec: SIGINT and SIGTERM back to their defaults, and SIGINT when
+    the parent dies.
+
+    A shell running us in the background (`cmd &`) starts us with SIGINT ignored, which
+    children inherit; a node that ignores SIGINT cannot shut down cleanly (a recorder would
+    not close its bag). And a parent killed outright (SIGKILL, e.g. a test's timeout) stops
+    nothing: its nodes, each in a session of its own, ran on as orphans and loaded the machine
+    until they were found. The kernel now sends them SIGINT (a clean shutdown) instead. Linux
+    sends it when the thread that started the child ends, so start nodes from a thread that
+    outlives them (NodeProcesses' callers stop their nodes before their threads end)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if _prctl is None:  # not Linux: no such safety net
+        return
+    _prctl(PR_SET_PDEATHSIG, int(signal.SIGINT), 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before prctl: nobody will stop us
+        os._exit(1)
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _load_prctl():
+    """libc's prctl, loaded here in the parent: a child between fork and exec must not dlopen
+    (another thread of the parent may have held the loader's lock at the fork)."""
+    try:
+        return ctypes.CDLL(None).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_prctl = _load_prctl()
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

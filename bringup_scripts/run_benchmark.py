@@ -3,15 +3,16 @@
 
     run_benchmark.py [--scenes 100] [--seed 0] [--methods packitin uninformed_physics
                      uninformed_pose] [--profile ideal|realistic] [--workers 1] [--out DIR]
-                     [--bags] [--mode lockstep|realtime] [--time-limit 20] [--params YAML]
+                     [--bags] [--free-space reduced|none] [--mode lockstep|realtime]
+                     [--time-limit 20] [--params YAML]
 
 The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
-skipped) and saved into DIR/scenes, so every method packs exactly the same scenes. Each worker
-runs the whole graph as processes in a ROS domain of its own, one graph per method (the
-Uninformed Physics MPC is chosen at start-up), and resets the hardware to each of its scenes
-in turn; trial i goes to worker i mod --workers, in a fixed order, so that a seed and a worker
-count give the same trials. Exit conditions are the paper's: success when the carton reaches
-the container base (stage FINE-TUNE), timeout after --time-limit s of execution, force
+skipped) and saved into DIR/scenes_<free space>, so every method packs exactly the same scenes.
+Each worker runs the whole graph as processes in a ROS domain of its own, one graph per method
+(the Uninformed Physics MPC is chosen at start-up), and resets the hardware to each of its
+scenes in turn; trial i goes to worker i mod --workers, in a fixed order, so that a seed and a
+worker count give the same trials. Exit conditions are the paper's: success when the carton
+reaches the container base (stage FINE-TUNE), timeout after --time-limit s of execution, force
 failure, object detached.
 
 Writes DIR/results.json (per trial, and per method under methods.<name>), DIR/results.md (our
@@ -66,11 +67,15 @@ class Trial:
     scene_file: Path
 
 
-def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True) -> list:
-    """(seed, file) of the first `count` seeds from first_seed whose scenes can be made."""
+def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True,
+                free_space: str = "reduced") -> list:
+    """(seed, file) of the first `count` seeds from first_seed whose scenes can be made, with
+    the generator's free_space setting (packitin_sim.scene.GeneratorSettings)."""
     from tqdm import tqdm
 
-    from packitin_sim.scene import SceneGenerationError, generate_scene
+    from packitin_sim.scene import GeneratorSettings, SceneGenerationError, generate_scene
+
+    settings = GeneratorSettings(free_space=free_space)
 
     folder.mkdir(parents=True, exist_ok=True)
     scenes, seed = [], first_seed
@@ -82,7 +87,7 @@ def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True
             path = folder / f"scene_{seed:06d}.yaml"
             try:
                 if not path.exists():
-                    generate_scene(seed).save(path)
+                    generate_scene(seed, settings=settings).save(path)
                 scenes.append((seed, path))
                 bar.update()
             except SceneGenerationError:
@@ -212,7 +217,8 @@ def results_markdown(summary: dict, config: dict) -> str:
     source = ("Table II, simulation, 100 scenes" if config["profile"] == "ideal"
               else "Table I, real hardware, 40 scenes")
     lines = [f"# Benchmark: profile `{config['profile']}`, {config['scenes']} scenes from seed "
-             f"{config['seed']}, {config['mode']} mode", "",
+             f"{config['seed']} (free space {config.get('free_space', 'reduced')}), "
+             f"{config['mode']} mode", "",
              f"Command: `{config['command']}`", "",
              "| Method | Success | Force Failure | Object Detached | Exec Time (s) | Dist (cm) "
              "| Force (N) |", "|---|---|---|---|---|---|---|"]
@@ -288,6 +294,9 @@ def parse_args(argv):
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("out/benchmark"))
     parser.add_argument("--bags", action="store_true", help="record a bag of every trial")
+    parser.add_argument("--free-space", choices=("reduced", "none"), default="reduced",
+                        help="scenes: the carton fits only snugly (reduced, default) or nowhere "
+                             "without touching (none)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")
@@ -325,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     try:
-        scenes = make_scenes(args.seed, args.scenes, args.out / "scenes")
+        scenes = make_scenes(args.seed, args.scenes, args.out / f"scenes_{args.free_space}",
+                             free_space=args.free_space)
     except BenchmarkError as error:
         print(f"run_benchmark: {error}", file=sys.stderr)
         return 1
@@ -366,7 +376,8 @@ def main(argv: list[str] | None = None) -> int:
                                                              else sys.argv[1:])
     config = {"scenes": len(scenes), "seed": args.seed, "seeds": [s for s, _ in scenes],
               "methods": args.methods, "profile": args.profile, "workers": args.workers,
-              "mode": args.mode, "time_limit": args.time_limit, "overrides": args.extra,
+              "free_space": args.free_space, "mode": args.mode, "time_limit": args.time_limit,
+              "overrides": args.extra,
               "command": command, "wall_time": time.monotonic() - started}
     summary = summarise(results, args.methods)
     (args.out / "results.json").write_text(json.dumps(

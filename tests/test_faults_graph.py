@@ -310,9 +310,6 @@ def _read_back(bag: Path) -> Counter:
     return counts
 
 
-@pytest.mark.xfail(strict=False, reason="recorder: a SIGKILL while a chunk is written can leave "
-                   "a bag that bag_is_complete() accepts but whose last chunk is truncated "
-                   "(rosbags: Truncated record); seen once on a clean clone")
 def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_path):
     bag = tmp_path / "killed"
     handle, _ = start_run(g, time_limit=60.0)

@@ -18,11 +18,12 @@ from packitin_msgs.msg import ObjectState, ObjectStateArray, SceneDescription
 from packitin_msgs.srv import PlanPlacement
 from packitin_planner.planner_node import PlannerNode
 from packitin_sim.ros_util import from_pose, scene_description, set_pose
-from packitin_sim.scene import generate_scene
+from packitin_sim.scene import GeneratorSettings, generate_scene
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      reliability=ReliabilityPolicy.RELIABLE)
-SCENE = generate_scene(0)
+# A full container (no collision-free placement): G is never empty.
+SCENE = generate_scene(0, settings=GeneratorSettings(free_space="none"))
 PARAMS_FILE = Path(__file__).resolve().parent.parent / "packitin_planner/config/planner.yaml"
 Request = PlanPlacement.Request
 
@@ -111,7 +112,7 @@ def test_plans_from_the_estimated_state_and_publishes_latched_markers(in_process
     assert response.pack_pose.header.frame_id == "world"
     assert inside_container(response.pack_pose.pose)
     assert set(response.collision_objects) <= set(SCENE.object_names)
-    assert response.collision_objects  # a generated scene has no free placement: G is not empty
+    assert response.collision_objects  # no free placement in this scene: G is not empty
     assert 0.0 <= response.cost < 1000.0  # no lasting penetration at the best sample
     assert 0.0 < response.planning_time < 60.0
     assert "physics_informed" in response.message and "passata" in response.message

@@ -261,3 +261,100 @@ def test_every_checkpoint_is_a_complete_bag(tmp_path):
     assert info["message_count"] == 13 and info["custom_data"]["seed"] == "1"
     _, messages = replay.read_messages(bag.path)
     assert [t for _, t, _ in messages] == [0, 1, 2, 3, 10, 11, 12, 13, 20, 21, 22, 23, 100]
+
+
+def _read_back_everything(bag: Path) -> list[int]:
+    """Sequence numbers of a complete bag read with rosbags and with mcap's ROS 2 decoder,
+    which must agree with each other and with metadata.yaml."""
+    info = _metadata(bag)
+    typestore = recorder.make_typestore()
+    with Reader(bag) as reader:
+        assert reader.message_count == info["message_count"]
+        seen = [int(typestore.deserialize_cdr(data, c.msgtype).data.split()[0])
+                for c, _, data in reader.messages()]
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        decoded = [int(m.data.split()[0]) for _, _, _, m in make_reader(
+            f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+    assert decoded == seen and len(seen) == info["message_count"]
+    return seen
+
+
+def test_chunks_closed_between_checkpoints_stay_in_the_bag(tmp_path):
+    """ROS-free: more than a chunk (1 MiB) between two checkpoints. rosbags closes such a chunk
+    by itself; it used to land behind the last checkpoint's footer, be cut off by the next
+    checkpoint and stay indexed: a bag that bag_is_complete() accepted but that read back
+    truncated (or with a chunk checksum mismatch)."""
+    from rclpy.serialization import serialize_message
+
+    bag = recorder.BagRecorder(tmp_path / "big")
+    bag.add_topic("/chatter", "std_msgs/msg/String")
+    n = 0
+    for _ in range(3):
+        for _ in range(1500):  # about 1.5 MB
+            bag.write("/chatter", 1000 + n, serialize_message(String(data=f"{n} " + "x" * 1000)))
+            n += 1
+        bag.flush()
+        assert recorder.bag_is_complete(bag.path)
+        assert _read_back_everything(bag.path) == list(range(n))
+    for _ in range(1500):  # and the same without a checkpoint before the close
+        bag.write("/chatter", 1000 + n, serialize_message(String(data=f"{n} " + "x" * 1000)))
+        n += 1
+    bag.close()
+    assert recorder.bag_is_complete(bag.path)
+    assert _read_back_everything(bag.path) == list(range(n))
+    recovered = recorder.recover_bag(bag.path)  # recovery writes many chunks in one go
+    assert recorder.bag_is_complete(recovered)
+    assert _read_back_everything(recovered) == list(range(n))
+
+
+_WRITE_UNTIL_KILLED = """
+import sys, time
+sys.path.insert(0, sys.argv[2])
+import recorder
+from rclpy.serialization import serialize_message
+from std_msgs.msg import String
+bag = recorder.BagRecorder(sys.argv[1])
+bag.add_topic("/small", "std_msgs/msg/String")
+bag.add_topic("/big", "std_msgs/msg/String")
+print("ready", flush=True)
+n, last = 0, time.monotonic()
+while True:
+    # Every 20th message 0.1 to 1.5 MB: chunks also close by themselves between checkpoints.
+    big = n % 20 == 19
+    text = f"{n} " + ("y" * (100_000 * (1 + n % 15)) if big else "x" * 200)
+    bag.write("/big" if big else "/small", time.time_ns(), serialize_message(String(data=text)))
+    n += 1
+    time.sleep(0.001)
+    if time.monotonic() - last > 0.05:
+        bag.flush()
+        last = time.monotonic()
+"""
+
+
+def test_a_bag_killed_at_any_moment_reads_back_up_to_its_last_complete_chunk(tmp_path):
+    """ROS-free: a writer checkpointing every 50 ms is SIGKILLed at random moments. Whatever it
+    leaves is either a complete bag or one that recover_bag() makes complete; both read back
+    with rosbags and mcap, and hold an unbroken prefix of what was written."""
+    import random
+    import subprocess
+
+    rng = random.Random(1234)
+    outcomes = Counter()
+    for i in range(12):
+        bag = tmp_path / f"killed_{i}"
+        proc = subprocess.Popen([sys.executable, "-c", _WRITE_UNTIL_KILLED, str(bag),
+                                 str(SCRIPTS)], stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            time.sleep(rng.uniform(0.1, 0.6))
+        finally:
+            proc.kill()
+            proc.wait(10)
+            proc.stdout.close()
+        _, _, scanned = recorder.scan_mcap(next(bag.glob("*.mcap")))
+        complete = recorder.bag_is_complete(bag)
+        outcomes["complete" if complete else "recovered"] += 1
+        seen = _read_back_everything(bag if complete else recorder.recover_bag(bag))
+        assert len(seen) == len(scanned)
+        assert seen == sorted(seen) and seen == list(range(len(seen))), "a gap in the bag"
+    assert outcomes["complete"] + outcomes["recovered"] == 12

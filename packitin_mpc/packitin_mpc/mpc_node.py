@@ -73,6 +73,7 @@ from packitin_sim.ros_util import (
     declare,
     from_pose,
     from_time,
+    release_freed_memory,
     run_node,
     set_stamp,
 )
@@ -336,6 +337,8 @@ class MpcNode(Node):
             self._finish(episode, TaskStatus.OUTCOME_ABORTED,
                          f"the scene changed (now {scene.scene_id})")
             old.optimizer.close()
+            del old
+            release_freed_memory()
         self.get_logger().info(f"scene {scene.scene_id}: model with "
                                f"{len(mpc.world.object_names)} objects "
                                f"{list(mpc.world.object_names)}")

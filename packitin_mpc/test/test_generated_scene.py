@@ -8,11 +8,13 @@ from packitin_sim.emulator import Emulator
 from packitin_sim.scene import generate_scene
 from packitin_sim.world import World, WorldOptions
 
-# The placement planner's answer for scene 13 (S = 300, M = 30, seed 0), fixed here so that the
-# test follows the MPC alone: the carton overlaps the tea box, which it must push aside.
-SEED = 13
-PACK = np.array([0.4696641713536804, 0.038886874257574644, 0.0625])
-G = ["tea_box"]
+# The placement planner's answer for scene 6 (S = 300, M = 30, seed 0), fixed here so that the
+# test follows the MPC alone: the padded carton touches the tomato tin and the tea box there,
+# which it must get past to the floor.
+SEED = 6
+PACK = np.array([0.486099777208708, -0.09724283023349302, 0.0625])
+PACK_QUAT = np.array([0.7228796458761447, 0.0, 0.0, -0.6909739630246422])
+G = ["tomato_can", "tea_box"]
 
 
 @pytest.mark.slow
@@ -20,9 +22,10 @@ def test_a_generated_scene_reaches_the_base_through_contact():
     scene = generate_scene(SEED)
     emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
     mpc = PackingMPC(scene, MPCOptions())
-    mpc.set_goal(PACK, G)  # position only: with the planner's yaw it stalls 2 cm short
+    mpc.set_goal(PACK, G, PACK_QUAT)
     loop = ClosedLoop(emulator, mpc)
     result = loop.run(time_limit=20.0, stop_at_fine_tune=True)
+    mpc.optimizer.close()
     assert result.outcome == "success", result
-    assert result.final_distance < 0.05
+    assert result.final_distance < 0.03
     assert mpc.task.inside(mpc.held_position(mpc.full_state(loop.measure())))

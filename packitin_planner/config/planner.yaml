@@ -9,6 +9,15 @@ planner:
     weights: [1.0, 1.0, 10.0]     # W = (w_x, w_y, w_z) on each object's displacement in J
     beta: 1000.0                  # weight of each lasting penetration in J
     penetration_threshold: 0.002  # m: deeper contacts after M steps are lasting penetrations
+    # Beyond the paper (0 / 0.0 give its planner): the last third of the S samples scatter
+    # around the settled poses of the first round's 8 best; the carton is grown by 4 mm sideways
+    # in the planner's model, so that a pose with less room than the MPC's placement error
+    # costs what pushing its neighbours costs.
+    refine_fraction: 0.3333333333333333
+    refine_elites: 8
+    refine_spread_xy: 0.01        # m
+    refine_spread_yaw: 0.15       # rad
+    object_padding: 0.004         # m, read-only
     threads: 2                    # rollout threads, pinned (results reproducible per count)
     timestep: 0.006               # s, the planner's physics step (the MPC's)
     state_source: estimator       # estimator (/estimator/objects) | ground_truth (/ground_truth/objects)

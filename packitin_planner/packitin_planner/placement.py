@@ -105,6 +105,19 @@ class PlannerSettings:
     # sample disturbs, not the model relaxing the state (up to 7 mm of weighted displacement
     # per plan on hand-built scenes, enough to let a touching sample beat a free one).
     presettle_steps: int = 30
+    # Beyond the paper: the last refine_fraction of the S samples are drawn around the settled
+    # poses of the refine_elites best of the first ones (Gaussian, refine_spread_xy m and
+    # refine_spread_yaw rad), where the physics pushed the object towards room. In scenes with
+    # little free space, uniform samples rarely land where the object fits; see plan().
+    refine_fraction: float = 1.0 / 3.0
+    refine_elites: int = 8
+    refine_spread_xy: float = 0.01
+    refine_spread_yaw: float = 0.15
+    # Beyond the paper: the object to pack is grown by this much on every side (m, not in
+    # height) in the planner's model, for J and for G. The MPC does not place it to the
+    # millimetre: a pose that fits with no room to spare is approached a centimetre off and
+    # lands on a neighbour's edge; padded, such a pose costs what pushing that neighbour costs.
+    object_padding: float = 0.004
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.
@@ -123,6 +136,15 @@ class PlannerSettings:
             math.isfinite(w) and w >= 0.0 for w in self.weights
         ):
             problems.append(f"weights must be 3 finite numbers >= 0, got {self.weights!r}")
+        if not (math.isfinite(self.refine_fraction) and 0.0 <= self.refine_fraction < 1.0):
+            problems.append(f"refine_fraction must be in [0, 1), got {self.refine_fraction!r}")
+        if isinstance(self.refine_elites, bool) or not isinstance(
+                self.refine_elites, (int, np.integer)) or self.refine_elites < 1:
+            problems.append(f"refine_elites must be an integer >= 1, got {self.refine_elites!r}")
+        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                problems.append(f"{name} must be finite and >= 0, got {value!r}")
         for name in ("beta", "penetration_threshold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -245,9 +267,11 @@ class PlacementPlanner:
         """New cost weights, sample counts and caps apply from the next plan; the timestep and
         the thread count shape the model and the thread pool, so they cannot change."""
         current = getattr(self, "_settings", None)
-        if current is not None and (settings.timestep, settings.threads) != (
-                current.timestep, current.threads):
-            raise ValueError("timestep and threads are fixed when the planner is built")
+        if current is not None and (settings.timestep, settings.threads,
+                                    settings.object_padding) != (
+                current.timestep, current.threads, current.object_padding):
+            raise ValueError("timestep, threads and object_padding are fixed when the planner "
+                             "is built")
         self._settings = settings
 
     # ---- model ---------------------------------------------------------------------------------
@@ -257,7 +281,8 @@ class PlacementPlanner:
         spec = build_scene_spec(self.scene, timestep=self.settings.timestep,
                                 include_ground=False)
         parking = self.container.container_to_world(np.array([0.0, 0.0, _PARKING_HEIGHT]))
-        add_object(spec, self.object_spec, self.object_name, parking, self.container.quat)
+        add_object(spec, _padded(self.object_spec, self.settings.object_padding),
+                   self.object_name, parking, self.container.quat)
         # Contact sensors for K: one per pair of bodies that can penetrate each other, each
         # reporting (number of contacts, deepest distance) of that pair.
         self._sensor_pairs = [
@@ -302,13 +327,35 @@ class PlacementPlanner:
         """`count` upright poses on the floor: (positions (n, 3), quats (n, 4), yaws (n,))."""
         yaws = rng.uniform(-np.pi, np.pi, count)
         unit = rng.uniform(-1.0, 1.0, (count, 2))
+        room_x, room_y = self._room(yaws)
+        return self._poses_at(unit * np.column_stack([room_x, room_y]), yaws)
+
+    def sample_poses_near(self, centres: np.ndarray, centre_yaws: np.ndarray, count: int,
+                          rng: np.random.Generator):
+        """`count` upright floor poses scattered around the given ones (world positions
+        (k, 3), container-frame yaws (k,)), taken in turn; clipped to the floor."""
+        pick = np.arange(count) % len(centres)
+        local = self.container.world_to_container(np.asarray(centres)[pick])[:, :2]
+        local = local + rng.normal(0.0, self.settings.refine_spread_xy, (count, 2))
+        yaws = np.asarray(centre_yaws)[pick] + rng.normal(0.0, self.settings.refine_spread_yaw,
+                                                          count)
+        yaws = (yaws + np.pi) % (2.0 * np.pi) - np.pi
+        room_x, room_y = self._room(yaws)
+        local = np.clip(local, -np.column_stack([room_x, room_y]),
+                        np.column_stack([room_x, room_y]))
+        return self._poses_at(local, yaws)
+
+    def _room(self, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """How far the centre may go from the floor's centre along x and y at each yaw. A yaw
+        at which the footprint is wider than the floor is kept at the centre line: it collides
+        with the walls and its cost says so."""
         reach_x, reach_y = self._reach(yaws)
-        # A yaw at which the footprint is wider than the floor is kept at the centre line: it
-        # collides with the walls and its cost says so.
-        room_x = np.maximum(0.0, 0.5 * self.container.width - reach_x)
-        room_y = np.maximum(0.0, 0.5 * self.container.length - reach_y)
-        local = np.column_stack([unit[:, 0] * room_x, unit[:, 1] * room_y,
-                                 np.full(count, 0.5 * self.object_spec.height)])
+        return (np.maximum(0.0, 0.5 * self.container.width - reach_x),
+                np.maximum(0.0, 0.5 * self.container.length - reach_y))
+
+    def _poses_at(self, local_xy: np.ndarray, yaws: np.ndarray):
+        """(positions, quats, yaws) of upright floor poses at container-frame x, y and yaw."""
+        local = np.column_stack([local_xy, np.full(len(yaws), 0.5 * self.object_spec.height)])
         positions = self.container.container_to_world(local)
         quats = _compose_yaw(np.asarray(self.container.quat, dtype=float), yaws)
         return positions, quats, yaws
@@ -420,7 +467,8 @@ class PlacementPlanner:
         """Rollout arrays, reused while the batch shape repeats (the usual case)."""
         key = (count, steps)
         if key not in self._buffers:
-            self._buffers.clear()
+            if len(self._buffers) >= 4:  # a plan uses two shapes (its two rounds)
+                self._buffers.clear()
             self._buffers[key] = (
                 np.empty((count, self._nstate)),
                 np.zeros((count, self.model.nv)),  # qacc warm-start: zero for every sample
@@ -454,8 +502,13 @@ class PlacementPlanner:
             samples = 1  # one uninformed pose; it is still simulated so that its cost is known
         start_state = self.start_state(object_poses)
         rng = np.random.default_rng(int(seed) & 0xFFFF_FFFF_FFFF_FFFF)  # any int64 seed
-        positions, quats, yaws = self.sample_poses(samples, rng)
+        refined = 0 if strategy == STRATEGY_RANDOM else int(
+            round(samples * self.settings.refine_fraction))
+        positions, quats, yaws = self.sample_poses(samples - refined, rng)
         evaluation = self._evaluate(start_state, positions, quats, steps)
+        if refined and np.isfinite(evaluation.costs).any():
+            evaluation, positions, quats, yaws = self._refine(
+                start_state, evaluation, positions, quats, yaws, refined, steps, rng)
         if not np.isfinite(evaluation.costs).any():
             raise PlanningInputError("the physics diverged in every sample: check the state "
                                      "(objects far inside each other?) and the timestep")
@@ -484,6 +537,30 @@ class PlacementPlanner:
             initial_poses=self.poses_in(start_state), settled_poses=settled_poses,
             num_samples=samples, settle_steps=steps, seed=int(seed),
             planning_time=time.perf_counter() - start, notes=notes)
+
+    def _refine(self, start_state: np.ndarray, first: Evaluation, positions: np.ndarray,
+                quats: np.ndarray, yaws: np.ndarray, count: int, steps: int,
+                rng: np.random.Generator):
+        """A second round of `count` samples around the settled poses of the best of the first
+        round; returns the evaluation and poses of both rounds, in sampling order."""
+        finite = np.flatnonzero(np.isfinite(first.costs))
+        elites = finite[np.argsort(first.costs[finite], kind="stable")][
+            :self.settings.refine_elites]
+        centres = first.settled_positions[elites, -1]
+        centre_yaws = np.array([self._container_yaw(q) for q in first.settled_quats[elites, -1]])
+        near_positions, near_quats, near_yaws = self.sample_poses_near(
+            centres, centre_yaws, count, rng)
+        second = self._evaluate(start_state, near_positions, near_quats, steps)
+        both = Evaluation(*(np.concatenate([getattr(first, f.name), getattr(second, f.name)])
+                            for f in dataclasses.fields(Evaluation)))
+        return (both, np.concatenate([positions, near_positions]),
+                np.concatenate([quats, near_quats]), np.concatenate([yaws, near_yaws]))
+
+    def _container_yaw(self, quat: np.ndarray) -> float:
+        """Heading (rad, container frame) of an orientation, as _upright_on_floor reads it."""
+        _, upright = self._upright_on_floor(np.asarray(self.container.pos, float), quat)
+        local = _quat_multiply(_quat_conjugate(np.asarray(self.container.quat, float)), upright)
+        return float(2.0 * math.atan2(local[3], local[0]))
 
     def settled_scene(self, result: PlacementResult) -> Scene:
         """The scene after the chosen sample settled, the packed object included as placed."""
@@ -557,6 +634,27 @@ class PlacementPlanner:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _padded(obj: ObjectSpec, padding: float) -> ObjectSpec:
+    """The object grown by `padding` sideways (box x and y, cylinder radius), same height."""
+    if padding == 0.0:
+        return obj
+    if obj.shape == "box":
+        x, y, z = obj.size
+        return dataclasses.replace(obj, size=(x + 2.0 * padding, y + 2.0 * padding, z))
+    radius, height = obj.size
+    return dataclasses.replace(obj, size=(radius + padding, height))
+
+
+def _quat_conjugate(quat: np.ndarray) -> np.ndarray:
+    return np.array([quat[0], -quat[1], -quat[2], -quat[3]])
+
+
+def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
+    return out
 
 
 def _compose_yaw(base_quat: np.ndarray, yaws: np.ndarray) -> np.ndarray:

@@ -47,7 +47,8 @@ STRATEGY_NAMES = {PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED: STRATEGY_PHYS
                   PlanPlacement.Request.STRATEGY_RANDOM: STRATEGY_RANDOM}
 DEFAULT_FRAME = "world"
 # Parameters that change the planner's costs or sample counts: settable while running.
-_COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold")
+_COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
+                    "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw")
 
 
 class PlannerNode(Node):
@@ -74,6 +75,20 @@ class PlannerNode(Node):
             penetration_threshold=p("penetration_threshold", defaults.penetration_threshold,
                                     "m: contacts deeper than this after M steps are lasting "
                                     "penetrations", low=0.0, high=0.1),
+            refine_fraction=p("refine_fraction", defaults.refine_fraction, "share of the S "
+                              "samples drawn around the best of the others (0 = the paper's "
+                              "uniform sampling only)", low=0.0, high=0.99),
+            refine_elites=p("refine_elites", defaults.refine_elites, "how many of the first "
+                            "round's best samples the refinement scatters around", low=1,
+                            high=1000),
+            refine_spread_xy=p("refine_spread_xy", defaults.refine_spread_xy, "m, standard "
+                               "deviation of the refinement's x and y", low=0.0, high=0.5),
+            refine_spread_yaw=p("refine_spread_yaw", defaults.refine_spread_yaw, "rad, "
+                                "standard deviation of the refinement's yaw", low=0.0,
+                                high=3.15),
+            object_padding=p("object_padding", defaults.object_padding, "m the object to pack "
+                             "is grown by sideways in the planner's model (room for the MPC's "
+                             "placement error)", read_only=True, low=0.0, high=0.05),
             threads=p("threads", defaults.threads, "rollout threads (pinned: results are "
                       "reproducible for a given count); 0 = the service thread", read_only=True,
                       low=0, high=256),
@@ -132,7 +147,12 @@ class PlannerNode(Node):
             penetration_threshold=float(values["penetration_threshold"]),
             timestep=float(values["timestep"]), threads=int(values["threads"]),
             max_samples=int(values["max_samples"]),
-            max_settle_steps=int(values["max_settle_steps"]))
+            max_settle_steps=int(values["max_settle_steps"]),
+            refine_fraction=float(values["refine_fraction"]),
+            refine_elites=int(values["refine_elites"]),
+            refine_spread_xy=float(values["refine_spread_xy"]),
+            refine_spread_yaw=float(values["refine_spread_yaw"]),
+            object_padding=float(values["object_padding"]))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         values = dict(self.params)

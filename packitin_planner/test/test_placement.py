@@ -253,7 +253,57 @@ def test_poses_of_other_objects_in_the_state_are_ignored(full_planner):
     (dict(weights=(1.0, 1.0)), "weights must be 3 finite numbers"),
     (dict(beta=-1.0), "beta must be finite and >= 0"),
     (dict(timestep=0.0), "timestep must be in"),
+    (dict(refine_fraction=1.0), "refine_fraction must be in"),
+    (dict(refine_elites=0), "refine_elites must be an integer"),
+    (dict(object_padding=-0.001), "object_padding must be finite and >= 0"),
 ])
 def test_bad_settings_fail_at_construction(settings, expected):
     with pytest.raises(ValueError, match=expected):
         PlannerSettings(**settings)
+
+
+def test_the_refinement_round_samples_around_the_best_of_the_first(full_planner):
+    """The last refine_fraction of the S samples scatter around the settled poses of the
+    first round's best few, within a few spreads; S stays S."""
+    settings = full_planner.settings
+    result = full_planner.plan(seed=3, num_samples=60)
+    assert len(result.costs) == len(result.candidate_positions) == 60
+    first = 60 - round(60 * settings.refine_fraction)
+    rng = np.random.default_rng(3)
+    positions, quats, _ = full_planner.sample_poses(first, rng)
+    np.testing.assert_allclose(result.candidate_positions[:first], positions)
+    evaluation = full_planner.evaluate(None, positions, quats)
+    np.testing.assert_allclose(result.costs[:first], evaluation.costs)
+    elites = np.argsort(evaluation.costs, kind="stable")[:settings.refine_elites]
+    centres = evaluation.settled_positions[elites, -1, :2]
+    refined = result.candidate_positions[first:, :2]
+    distance = np.linalg.norm(refined[:, None] - centres[None], axis=2).min(axis=1)
+    assert distance.max() < 5.0 * settings.refine_spread_xy
+
+
+def test_without_refinement_all_samples_are_uniform(full_planner):
+    uniform = PlannerSettings(refine_fraction=0.0)
+    with PlacementPlanner(full_planner.scene, uniform) as planner:
+        result = planner.plan(seed=3, num_samples=30)
+    positions, _, _ = planner.sample_poses(30, np.random.default_rng(3))
+    np.testing.assert_allclose(result.candidate_positions, positions)
+
+
+def test_padding_makes_a_snug_gap_cost_more_than_a_roomy_one(gap_planner):
+    """The padded object pushes neighbours from a pose with less room than the padding, so a
+    pose with room to spare wins; unpadded, both are free and cost about nothing."""
+    start = gap_planner.start_state(None)
+    (x0, x1), (y0, y1) = FREE_REGION
+    half_x = CATALOGUE.object_to_pack.half_extents[0]
+    height = CATALOGUE.object_to_pack.height
+    # 1 mm from the free region's edge (a neighbour) and at its middle
+    snug = CONTAINER.container_to_world(np.array([x1 - half_x - 0.001, 0.5 * (y0 + y1),
+                                                  0.5 * height]))
+    roomy = CONTAINER.container_to_world(np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1),
+                                                   0.5 * height]))
+    quats = np.tile(np.asarray(CONTAINER.quat, float), (2, 1))
+    padded = gap_planner._evaluate(start, np.array([snug, roomy]), quats, 30).costs
+    with PlacementPlanner(gap_planner.scene, PlannerSettings(object_padding=0.0)) as plain:
+        unpadded = plain.evaluate(None, np.array([snug, roomy]), quats).costs
+    assert padded[0] > padded[1] + 0.001
+    assert unpadded.max() < 0.001

@@ -47,6 +47,7 @@ from packitin_sim.ros_util import (
     LATCHED,
     declare,
     from_time,
+    release_freed_memory,
     run_node,
     scene_description,
     set_pose,
@@ -215,6 +216,7 @@ class HardwareNode(Node):
         self.frame_number = 0
         self.last_command_stamp = previous_time
         self._prepare_messages()
+        release_freed_memory()  # the previous scene's world and emulator are gone
 
     def _publish_scene(self) -> None:
         msg = scene_description(self.scene, self.scene_source)

@@ -2,8 +2,10 @@
 
 ROS-free. `generate_scene` fills the container the way the paper's experiments did: drop the
 distractors in, shake the container, let them settle, and keep the scene only when everything
-ended inside and the object to pack has no collision-free placement on the floor, so that packing
-it requires pushing objects aside.
+ended inside and the free space is reduced: by default the object to pack fits somewhere on the
+floor, but nowhere with room to spare (GeneratorSettings.free_space), so that a careless placement
+collides and a good one needs precision or a push; or, for the harder "none" variant, it has no
+collision-free placement at all.
 """
 
 from __future__ import annotations
@@ -355,7 +357,8 @@ def _placement_grid(container: Container, grid: float) -> tuple[np.ndarray, floa
 
 
 def has_collision_free_placement(
-    scene: Scene, grid: float = 0.0025, yaws: int = 72, certify: bool = True
+    scene: Scene, grid: float = 0.0025, yaws: int = 72, certify: bool = True,
+    clearance: float = 0.0,
 ) -> bool:
     """Whether the object to pack fits upright on the container floor without touching anything.
 
@@ -368,8 +371,11 @@ def has_collision_free_placement(
     rotation to the nearest sample, about 3 mm with the defaults), so that False is a
     certificate: no placement exists anywhere in the continuum, not only at the samples. True
     then means a placement exists up to that shrinkage.
+
+    clearance: the footprint is first grown by this much on every side (m): True then means
+    the object fits with at least that room all round.
     """
-    shrink = _covering_distance(scene, grid, yaws) if certify else 0.0
+    shrink = (_covering_distance(scene, grid, yaws) if certify else 0.0) - clearance
     return _first_free_sample(scene, grid, yaws, shrink) is not None
 
 
@@ -533,6 +539,28 @@ class GeneratorSettings:
     max_penetration: float = 0.004  # m, deeper contacts reject the scene as not physical
     placement_grid: float = 0.0025  # m
     placement_yaws: int = 72
+    # What room the object to pack finds on the floor (upright, checked on the placement grid):
+    # - "reduced" (default): it fits somewhere, but nowhere with free_clearance of room on every
+    #   side: the free space is reduced until a careless placement collides (the paper's
+    #   "intentionally reduce the available free space"), and a good one needs precision or a
+    #   push of a few millimetres;
+    # - "none": no collision-free placement at all (certified for the continuum). Harder than
+    #   the paper's scenes in our physics: on four such scenes not one of 1200 sampled poses let
+    #   a straight, force-limited (30-60 N) descent of the carton reach the floor, not even the
+    #   pose of least overlap: it lands on the flat top of what it overlaps, which a push from
+    #   above cannot move (README, "Scenes").
+    free_space: str = "reduced"
+    free_clearance: float = 0.01  # m
+
+    def __post_init__(self) -> None:
+        if self.free_space not in FREE_SPACE_MODES:
+            raise ValueError(f"free_space must be one of {FREE_SPACE_MODES}, got "
+                             f"{self.free_space!r}")
+        if not (math.isfinite(self.free_clearance) and self.free_clearance > 0.0):
+            raise ValueError(f"free_clearance must be > 0 m, got {self.free_clearance!r}")
+
+
+FREE_SPACE_MODES = ("reduced", "none")
 
 
 class SceneGenerationError(RuntimeError):
@@ -549,7 +577,7 @@ def generate_scene(
     """A settled, cluttered scene of the first `n_objects` distractors, deterministic in `seed`.
 
     Attempt k simulates with a generator seeded by (seed, k); the first attempt whose scene has
-    every object at rest and inside and no collision-free placement for the object to pack is
+    every object at rest and inside and the free space that settings.free_space asks for is
     returned. MuJoCo runs single-threaded here, so the result is reproducible on a given
     machine and build.
     """
@@ -591,14 +619,13 @@ def generate_scene(
                 PlacedObject(name, tuple(float(p) for p in pos), tuple(float(q) for q in quat))
                 for name, (pos, quat) in poses.items()
             ],
-            info={"generator": "insert_shake_settle", "attempt": attempt, "n_objects": n_objects},
+            info={"generator": "insert_shake_settle", "attempt": attempt, "n_objects": n_objects,
+                  "free_space": settings.free_space},
         )
         if reason is None and containment_violations(scene):
             reason = "not inside"
-        if reason is None and has_collision_free_placement(
-            scene, settings.placement_grid, settings.placement_yaws
-        ):
-            reason = "free placement"
+        if reason is None:
+            reason = _free_space_rejection(scene, settings)
         if reason is None:
             scene.info["rejected_attempts"] = dict(sorted(rejections.items()))
             return scene
@@ -606,6 +633,18 @@ def generate_scene(
     raise SceneGenerationError(
         f"seed {seed}: no usable scene in {max_attempts} attempts (rejections: {rejections})"
     )
+
+
+def _free_space_rejection(scene: Scene, settings: GeneratorSettings) -> str | None:
+    grid, yaws = settings.placement_grid, settings.placement_yaws
+    if settings.free_space == "none":
+        return "free placement" if has_collision_free_placement(scene, grid, yaws) else None
+    if not has_collision_free_placement(scene, grid, yaws, certify=False):
+        return "no free placement"
+    if has_collision_free_placement(scene, grid, yaws, certify=False,
+                                    clearance=settings.free_clearance):
+        return "roomy"
+    return None
 
 
 def _parking_poses(container: Container, objects: Sequence[ObjectSpec]) -> list[PlacedObject]:

@@ -13,6 +13,7 @@ import pytest
 
 from packitin_sim.catalogue import ObjectSpec, load_catalogue
 from packitin_sim.scene import (
+    GeneratorSettings,
     PlacedObject,
     Scene,
     build_scene_spec,
@@ -178,10 +179,31 @@ def test_generated_scene_has_all_distractors_inside(scenes, catalogue, seed):
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-def test_generated_scene_has_no_collision_free_placement_by_mujoco(scenes, seed):
+def test_generated_scene_has_reduced_free_space_by_mujoco(scenes, seed):
+    """Default scenes: the object to pack fits somewhere, but nowhere with free_clearance of
+    room (MuJoCo's distances, an independent search)."""
     probe = PlacementProbe(scenes[seed])
     best = probe.best_clearance(np.random.default_rng(seed))
-    assert best < 0.0, f"seed {seed}: MuJoCo found a placement with clearance {best:.4f} m"
+    limit = GeneratorSettings().free_clearance
+    assert best < limit, f"seed {seed}: MuJoCo found a placement with clearance {best:.4f} m"
+    # The generator's lattice found a free placement; the local search gets within a
+    # millimetre of it (it cannot be exact: such gaps are as narrow as the lattice allows).
+    assert has_collision_free_placement(scenes[seed], certify=False)
+    assert best > -0.001, f"seed {seed}: best clearance found {best:.4f} m"
+
+
+def test_full_scene_has_no_collision_free_placement_by_mujoco(catalogue):
+    scene = generate_scene(SEEDS[0], catalogue, settings=GeneratorSettings(free_space="none"))
+    assert scene.info["free_space"] == "none"
+    best = PlacementProbe(scene).best_clearance(np.random.default_rng(0))
+    assert best < 0.0, f"MuJoCo found a placement with clearance {best:.4f} m"
+
+
+def test_generator_settings_reject_unknown_free_space():
+    with pytest.raises(ValueError, match="free_space"):
+        GeneratorSettings(free_space="roomy")
+    with pytest.raises(ValueError, match="free_clearance"):
+        GeneratorSettings(free_clearance=0.0)
 
 
 @pytest.mark.parametrize("timestep", [0.002, 0.006])
@@ -272,6 +294,9 @@ def test_sparse_scene_has_a_free_placement(catalogue):
     scene = hand_built(catalogue, [(can, (-width / 2 + can.radius, -length / 2 + can.radius), 0.0)])
     assert has_collision_free_placement(scene)
     assert has_collision_free_placement(scene, certify=False)
+    # Room all round: 3 cm fits beside one can in the corner; half the floor's width does not.
+    assert has_collision_free_placement(scene, certify=False, clearance=0.03)
+    assert not has_collision_free_placement(scene, certify=False, clearance=0.5 * width)
     placement = find_collision_free_placement(scene)
     assert placement is not None and placement.name == scene.object_to_pack
     probe = PlacementProbe(scene)

@@ -77,3 +77,41 @@ def test_stop_returns_the_exit_code_of_a_clean_shutdown(tmp_path):
                                     "except KeyboardInterrupt:\n raise SystemExit(3)"])
         time.sleep(2.0)  # past the interpreter's start-up, into the try block
         assert processes.stop("sleeper", signal.SIGINT, timeout=15.0) == 3
+
+
+def _dead(pid: int) -> bool:
+    """Gone, or a zombie waiting for init to reap it."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def test_nodes_stop_when_the_process_that_started_them_is_killed(tmp_path):
+    """A parent killed outright (SIGKILL, as a test's timeout does) leaves no orphans: the
+    kernel sends its node processes SIGINT."""
+    import subprocess
+
+    owner = subprocess.Popen(
+        [sys.executable, "-c",
+         "import sys, time; sys.path.insert(0, sys.argv[1]); import ros_isolation; "
+         "procs = ros_isolation.NodeProcesses({}, sys.argv[2]); "
+         "print(procs.start('sleeper', ['sleep', '60']).pid, flush=True); time.sleep(60)",
+         os.path.dirname(ros_isolation.__file__), str(tmp_path)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(owner.stdout.readline())
+        assert not _dead(child)
+        owner.kill()
+        owner.wait(5)
+        deadline = time.monotonic() + 5.0
+        while not _dead(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _dead(child), "the node process outlived the process that started it"
+    finally:
+        owner.kill()
+        try:
+            os.kill(child, signal.SIGKILL)
+        except (ProcessLookupError, UnboundLocalError):
+            pass

@@ -18,7 +18,8 @@ mpc:
                   panda_joint6, panda_joint7]
     thresholds:
       clearance: 0.12              # m, dz of the pre-pack pose above the pack pose
-      pre_pack_tolerance: 0.03     # m, 3D distance to the pre-pack pose that ends PRE-PACK
+      pre_pack_tolerance: 0.03     # m: PRE-PACK ends this close to the pre-pack pose in x, y and
+                                   # at most this above it (lower over the spot counts)
       base_tolerance: 0.015        # m above the pack height that counts as the base (INSERT)
       fine_tune_tolerance: 0.015   # m, 3D distance to the pack pose that ends FINE-TUNE
       # Beyond the paper: the pack pose's yaw must also be reached (G collides at that yaw).

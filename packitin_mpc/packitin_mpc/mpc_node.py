@@ -212,8 +212,9 @@ class MpcNode(Node):
                           "as in /joint_states and /joint_trajectory"),
             clearance=p("thresholds.clearance", th.clearance, "m, dz of the pre-pack pose above "
                         "the pack pose", low=0.0, high=1.0),
-            pre_pack_tolerance=p("thresholds.pre_pack_tolerance", th.pre_pack_tolerance, "m, 3D "
-                                 "distance to the pre-pack pose that ends PRE-PACK", low=1e-4,
+            pre_pack_tolerance=p("thresholds.pre_pack_tolerance", th.pre_pack_tolerance, "m: "
+                                 "PRE-PACK ends within this of the pre-pack pose in x and y "
+                                 "and at most this above it (lower counts)", low=1e-4,
                                  high=1.0),
             base_tolerance=p("thresholds.base_tolerance", th.base_tolerance, "m above the pack "
                              "height that counts as the container base (ends INSERT)", low=1e-4,

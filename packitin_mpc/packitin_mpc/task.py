@@ -1,6 +1,7 @@
 """The packing task's stages, as in the paper's "Task Stages".
 
-PRE_PACK: reach the pack pose lifted by a clearance dz (G empty).
+PRE_PACK: reach the pack pose lifted by a clearance dz (G empty); a held object already lower
+          over the same spot (PRE-PACK's weak z weight lets it sink on the way) goes on too.
 INSERT: go for the pack pose with the obstacle repulsion of G; done when the held object
         reaches the container base (its height within base_tolerance of the pack pose's).
 FINE_TUNE: refine towards the pack pose until within fine_tune_tolerance (3D); then DONE.
@@ -23,7 +24,8 @@ PRE_PACK, INSERT, FINE_TUNE, DONE = "PRE_PACK", "INSERT", "FINE_TUNE", "DONE"
 @dataclass(frozen=True)
 class StageThresholds:
     clearance: float = 0.12             # m, dz of the pre-pack pose above the pack pose
-    pre_pack_tolerance: float = 0.03    # m, 3D distance to the pre-pack pose to go on
+    pre_pack_tolerance: float = 0.03    # m, x-y distance to the pre-pack pose, and height
+                                        # above it, to go on
     base_tolerance: float = 0.015       # m, height above the pack pose that counts as the base
     fine_tune_tolerance: float = 0.015  # m, 3D distance to the pack pose that completes
     # rad: yaw error (modulo the box's half turn) that still ends PRE-PACK, when the goal has a
@@ -87,8 +89,13 @@ class PackingTask:
         stage."""
         p = np.asarray(held_position, float)
         th = self.thresholds
-        if self.stage == PRE_PACK and np.linalg.norm(p - self.pre_pack_position) \
-                < th.pre_pack_tolerance and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
+        offset = p - self.pre_pack_position
+        if self.stage == PRE_PACK and np.hypot(offset[0], offset[1]) < th.pre_pack_tolerance \
+                and offset[2] < th.pre_pack_tolerance \
+                and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
+            # Within the tolerance of the pre-pack pose, or below it over the same spot: on
+            # generated scenes the carton sank below the pre-pack height on its way (PRE-PACK's
+            # z weight is 0.1), reached the pack pose itself and stayed in PRE-PACK to time out.
             self.stage = INSERT
         elif self.stage == INSERT:
             self.insert_steps += max(0, int(elapsed_steps))

@@ -85,3 +85,14 @@ def test_closed_loop_turns_the_carton_to_the_pack_yaw_in_free_space():
     xaxis = w.data.xmat[w.held_body].reshape(3, 3)[:, 0]
     assert mpc.task.yaw_error(xaxis) < 0.2
     assert mujoco.mj_name2id(mpc.world.model, mujoco.mjtObj.mjOBJ_SENSOR, "held_xaxis") >= 0
+
+
+def test_pre_pack_ends_below_the_pre_pack_pose_over_the_same_spot_but_not_beside_it():
+    pack = np.array([0.55, 0.0, 0.0625])
+    task = PackingTask(pack, ())
+    tolerance = task.thresholds.pre_pack_tolerance
+    above = task.pre_pack_position + [0.0, 0.0, 1.5 * tolerance]
+    assert task.update(above) == PRE_PACK  # too high
+    beside = pack + [1.5 * tolerance, 0.0, 0.0]
+    assert task.update(beside) == PRE_PACK  # low, but not over the spot
+    assert task.update(pack + [0.0, 0.5 * tolerance, 0.03]) == INSERT  # sank on the way

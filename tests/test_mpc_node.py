@@ -311,3 +311,32 @@ def test_the_console_script_reads_the_yaml_and_stops_on_a_bad_file_with_one_line
                             env=ros_isolation.isolated_ros_env())
     assert result.returncode == 2, result.stdout + result.stderr
     assert result.stdout.startswith("packitin mpc: ") and "missing.yaml" in result.stdout
+
+
+def test_goals_ending_differently_one_after_the_other_each_publish_their_outcome(
+        in_process_graph):
+    """A timeout then a success in one node: the final status of each is published (the
+    'goal ended' log once switched severity at one call site, which rclpy refuses with a
+    ValueError, and the success's status was lost)."""
+    from geometry_msgs.msg import Pose
+
+    from packitin_mpc.mpc_node import Episode
+    from packitin_mpc.task import PackingTask
+
+    node = start_mpc(in_process_graph)
+    outcomes = []
+    listener = in_process_graph.create_node("status_listener")
+    listener.create_subscription(TaskStatus, "/mpc/status", lambda m: outcomes.append(m.outcome),
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    in_process_graph.wait_for(lambda: node.pub_status.get_subscription_count() > 0, 10,
+                              "discovery")
+    pack = np.array([0.55, 0.0, 0.0625])
+    for outcome in (TaskStatus.OUTCOME_TIMEOUT, TaskStatus.OUTCOME_SUCCESS,
+                    TaskStatus.OUTCOME_TIMEOUT):
+        episode = Episode(request=None, pack_position=pack, pack_pose=Pose(),
+                          collision_objects=[], time_limit=1.0, task=PackingTask(pack, ()))
+        assert node._end(episode, outcome, "test")
+        assert episode.done.is_set()
+    in_process_graph.wait_for(lambda: len(outcomes) >= 3, 10, "three final statuses")
+    assert outcomes[-3:] == [TaskStatus.OUTCOME_TIMEOUT, TaskStatus.OUTCOME_SUCCESS,
+                             TaskStatus.OUTCOME_TIMEOUT]

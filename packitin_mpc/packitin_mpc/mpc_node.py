@@ -517,10 +517,14 @@ class MpcNode(Node):
         try:
             if hold:  # commanded before the result is out
                 self._publish_hold(self._joints.get())
-            log = self.get_logger().info if outcome == TaskStatus.OUTCOME_SUCCESS \
-                else self.get_logger().warn
-            log(f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
-                f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m)")
+            text = (f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
+                    f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m)")
+            # Two call sites: rclpy refuses a logging call site whose severity changes from one
+            # call to the next (ValueError), which lost the status of a success after a timeout.
+            if outcome == TaskStatus.OUTCOME_SUCCESS:
+                self.get_logger().info(text)
+            else:
+                self.get_logger().warn(text)
             self.pub_status.publish(self._status_message(episode, time_stamp=None))
         finally:
             episode.done.set()  # even when publishing failed (a context shut down)

@@ -11,10 +11,10 @@
 
 container:
   # An open plastic crate. Inner floor width (x, away from the robot) and length (y), wall height.
-  # Tuned with the generator: with the five distractors put in and shaken, about a quarter of the
-  # fills are kept (everything inside and at rest, no collision-free spot for the carton: the
-  # paper's situation), and the distractors cover 50-67 % of the floor (cans standing or lying),
-  # leaving room to push them aside.
+  # Tuned with the generator: the five distractors put in and shaken cover 50-67 % of the floor
+  # (cans standing or lying); most fills leave no collision-free spot for the carton at all
+  # (kept by free_space "none"), and about a third leave a snug one (the default, "reduced":
+  # fits, but nowhere with 1 cm of room).
   size: [0.23, 0.27, 0.15]
   wall_thickness: 0.01
   # Objects are inside when their centre is below h_max above the floor (the paper's t_z < h_max);

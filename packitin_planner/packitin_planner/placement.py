@@ -557,10 +557,16 @@ class PlacementPlanner:
                 np.concatenate([quats, near_quats]), np.concatenate([yaws, near_yaws]))
 
     def _container_yaw(self, quat: np.ndarray) -> float:
-        """Heading (rad, container frame) of an orientation, as _upright_on_floor reads it."""
-        _, upright = self._upright_on_floor(np.asarray(self.container.pos, float), quat)
-        local = _quat_multiply(_quat_conjugate(np.asarray(self.container.quat, float)), upright)
-        return float(2.0 * math.atan2(local[3], local[0]))
+        """Heading (rad, container frame) of an orientation: the yaw its upright pose keeps."""
+        container = self.container
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, quat)
+        axes = container.rotation.T @ rotation.reshape(3, 3)  # its axes in the container frame
+        x_axis = axes[:, 0]
+        if math.hypot(x_axis[0], x_axis[1]) > 1e-6:
+            return math.atan2(x_axis[1], x_axis[0])
+        # x axis vertical (it fell on its side): its y axis gives the heading
+        return math.atan2(axes[1, 1], axes[0, 1]) - 0.5 * math.pi
 
     def settled_scene(self, result: PlacementResult) -> Scene:
         """The scene after the chosen sample settled, the packed object included as placed."""
@@ -573,14 +579,7 @@ class PlacementPlanner:
         """The pose at (x, y) of pos, upright with the yaw of quat, centre at the sampled height."""
         container = self.container
         local = container.world_to_container(pos)
-        rotation = np.zeros(9)
-        mujoco.mju_quat2Mat(rotation, quat)
-        x_axis = container.rotation.T @ rotation.reshape(3, 3)[:, 0]  # in the container frame
-        if math.hypot(x_axis[0], x_axis[1]) > 1e-6:
-            yaw = math.atan2(x_axis[1], x_axis[0])
-        else:  # object x axis vertical (it fell on its side): use its y axis for the heading
-            y_axis = container.rotation.T @ rotation.reshape(3, 3)[:, 1]
-            yaw = math.atan2(y_axis[1], y_axis[0]) - 0.5 * math.pi
+        yaw = self._container_yaw(quat)
         local[2] = 0.5 * self.object_spec.height
         return (container.container_to_world(local),
                 _compose_yaw(np.asarray(container.quat, dtype=float), np.array([yaw]))[0])
@@ -645,16 +644,6 @@ def _padded(obj: ObjectSpec, padding: float) -> ObjectSpec:
         return dataclasses.replace(obj, size=(x + 2.0 * padding, y + 2.0 * padding, z))
     radius, height = obj.size
     return dataclasses.replace(obj, size=(radius + padding, height))
-
-
-def _quat_conjugate(quat: np.ndarray) -> np.ndarray:
-    return np.array([quat[0], -quat[1], -quat[2], -quat[3]])
-
-
-def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.zeros(4)
-    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
-    return out
 
 
 def _compose_yaw(base_quat: np.ndarray, yaws: np.ndarray) -> np.ndarray:

@@ -258,14 +258,20 @@ def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
     after = [(t, m) for t, m in list(w.trajectories) if t > t_thaw - 0.05 and len(m.points) > 1]
     stale = [(t, m) for t, m in after if t - _stamp(m) > COMMAND_TIMEOUT + 0.05]
     if stale:
-        assert "trajectory rejected, holding position: stale" in g.processes.log_text(
+        assert "trajectory rejected, keeping the last valid command: stale" in g.processes.log_text(
             "hardware")
         t_stale = stale[0][0]
-        fresh = [t for t, m in after if t > t_stale and t - _stamp(m) < COMMAND_TIMEOUT - 0.05]
+        # The hold lasts until the first plan the hardware may have accepted: the watcher's
+        # clock is not the hardware's, so any plan not clearly stale ends the window.
+        accepted = [t for t, m in after if t - _stamp(m) <= COMMAND_TIMEOUT + 0.05]
+        following = any(t_stale - COMMAND_TIMEOUT - 0.05 < t <= t_stale for t in accepted)
+        accepted = [t for t in accepted if t > t_stale]
         w.local.wait_for(lambda: w.sim_time > t_stale + 0.1, 30.0, "sim time")
-        until = min(fresh[0] if fresh else t_stale + 0.1, t_stale + 0.1)
+        until = min(accepted[0] if accepted else t_stale + 0.1, t_stale + 0.1)
         held = np.array([j[1] for j in w.joints_between(t_stale, until)])
-        if len(held) > 1:
+        if following:  # a valid plan came just before the stale one: the arm follows that
+            print("a valid plan came just before the stale one: no hold to check")
+        elif len(held) > 1:
             assert np.abs(held - held[0]).max() < 0.005, "the arm followed a stale plan"
     if t_thaw - t_freeze > COMMAND_TIMEOUT + SLACK:
         held_at = first_hold_after(g, t_freeze)

@@ -392,8 +392,9 @@ class HardwareNode(Node):
                         f"stale: stamped {age:.3f} s ago, more than controller.command_timeout")
             except TrajectoryError as error:
                 self._rejections += 1
-                self.get_logger().warn(f"trajectory rejected, holding position: {error}",
-                                       throttle_duration_sec=1.0)
+                self.get_logger().warn(
+                    f"trajectory rejected, keeping the last valid command: {error}",
+                    throttle_duration_sec=1.0)
                 return
             self.emulator.command(trajectory)
             self.last_command_stamp = max(self.last_command_stamp, start)

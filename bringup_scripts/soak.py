@@ -7,10 +7,13 @@ each node's memory and the MPC's replan rate over time.
 
 Every --sample-period s of wall time it records each node's resident memory (its process
 group's RSS) and the mean replan rate of the /mpc/diagnostics received since the last sample;
-the samples go to OUT/samples.jsonl and a line per trial to OUT/trials.jsonl. After the first
---warmup fraction of the run (at least one sample window), memory and replan rate are compared
-between the first and the last tenth of the rest. The goal: no node's memory grows by more
-than 10 % and the replan rate does not drop by more than 10 % (its noise). Ends with one JSON
+the samples go to OUT/samples.jsonl and a line per trial (with its mean replan rate) to
+OUT/trials.jsonl. After the first --warmup fraction of the run (at least one sample window),
+memory and replan rate are compared between the first and the last tenth of the rest, and the
+replan rate also scene by scene: each scene's last trial against its first after warm-up (the
+rate depends on the scene's contacts, so windows of wall time holding different scenes differ
+by more than a drift would). The goal: no node's memory grows by more than 10 % and the
+same-scene replan rate does not drop by more than 10 %. Ends with one JSON
 line; exit code 0 when the goal is met, 1 when not, 2 on bad arguments or a graph that does
 not come up.
 """
@@ -73,36 +76,62 @@ def summarise(samples: list[dict], trials: list[dict], warmup: float, duration: 
     a = window_means(samples, lambda s: s["replan_rate"], *first)
     b = window_means(samples, lambda s: s["replan_rate"], *last)
     replan = {"after_warmup": a, "end": b, "change": (b - a) / a if a and b is not None else None}
+    by_scene = same_scene_change(trials, t_warm)
     growths = [m["growth"] for m in memory.values() if m["growth"] is not None]
-    memory_ok = len(growths) == len(nodes) and max(growths) <= MEMORY_GROWTH_GOAL
-    replan_ok = replan["change"] is not None and replan["change"] >= -REPLAN_DROP_GOAL
+    memory_ok = bool(growths) and len(growths) == len(nodes) \
+        and max(growths) <= MEMORY_GROWTH_GOAL
+    replan_ok = by_scene["change"] is not None and by_scene["change"] >= -REPLAN_DROP_GOAL
     return {
         "minutes": round(duration / 60.0, 2), "trials": len(trials),
         "outcomes": dict(Counter(t["outcome"] for t in trials)),
         "samples": len(samples), "warmup_s": round(t_warm, 1), "memory": memory,
-        "replan_rate": replan, "memory_growth_goal": MEMORY_GROWTH_GOAL,
+        "replan_rate": replan, "replan_rate_same_scenes": by_scene,
+        "memory_growth_goal": MEMORY_GROWTH_GOAL,
         "replan_drop_goal": REPLAN_DROP_GOAL, "memory_ok": memory_ok, "replan_ok": replan_ok,
         "met": memory_ok and replan_ok,
     }
 
 
+def same_scene_change(trials: list[dict], t_warm: float) -> dict:
+    """The replan rate of the last pass over the scenes against the first pass after warm-up,
+    scene by scene: how fast the MPC replans depends on the scene (its contacts), so windows of
+    wall time that hold different scenes differ by more than any drift. None without two
+    passes."""
+    rated = [t for t in trials if t["t"] >= t_warm and t.get("replan_rate")]
+    seeds = sorted({t["seed"] for t in rated})
+    first, last = {}, {}
+    for t in rated:
+        first.setdefault(t["seed"], t["replan_rate"])
+        last[t["seed"]] = t["replan_rate"]
+    paired = [s for s in seeds if sum(t["seed"] == s for t in rated) >= 2]
+    if not paired:
+        return {"scenes": 0, "first_pass": None, "last_pass": None, "change": None}
+    ratios = [last[s] / first[s] for s in paired]
+    return {"scenes": len(paired),
+            "first_pass": sum(first[s] for s in paired) / len(paired),
+            "last_pass": sum(last[s] for s in paired) / len(paired),
+            "change": sum(ratios) / len(ratios) - 1.0}
+
+
 class Diagnostics:
-    """Replan rates from /mpc/diagnostics, drained by the sampler."""
+    """Replan rates from /mpc/diagnostics, drained by the sampler (per window of wall time)
+    and by the trial loop (per trial)."""
 
     def __init__(self, node):
         from packitin_msgs.msg import MpcDiagnostics
 
         self._lock = threading.Lock()
-        self._rates: list[float] = []
+        self._rates: dict[str, list[float]] = {"sample": [], "trial": []}
         node.create_subscription(MpcDiagnostics, "/mpc/diagnostics", self._on, 50)
 
     def _on(self, msg) -> None:
         with self._lock:
-            self._rates.append(float(msg.replan_rate))
+            for rates in self._rates.values():
+                rates.append(float(msg.replan_rate))
 
-    def drain(self) -> float | None:
+    def drain(self, which: str = "sample") -> float | None:
         with self._lock:
-            rates, self._rates = self._rates, []
+            rates, self._rates[which] = self._rates[which], []
         rates = [r for r in rates if r > 0]  # 0 = the window of a goal just begun
         return sum(rates) / len(rates) if rates else None
 
@@ -174,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                 while not stop.is_set() and time.monotonic() - start < duration:
                     seed = index % args.seeds
                     began = time.monotonic() - start
+                    diagnostics.drain("trial")
                     try:
                         result = runner.run(seed, args.method, time_limit=args.time_limit,
                                             timeout=max(120.0, 20 * args.time_limit))
@@ -183,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                     except trial.TrialError as error:
                         record = {"outcome": "error", "seed": seed, "error": str(error)}
                     record["t"] = round(began, 1)
+                    record["replan_rate"] = diagnostics.drain("trial")
                     trials.append(record)
                     log.write(json.dumps(record) + "\n")
                     log.flush()

@@ -59,6 +59,28 @@ class Plan:
     held_position: np.ndarray          # (3,) at the plan's start
 
 
+class StepClock:
+    """Whole model steps elapsed between the states the MPC plans from. The remainder carries
+    over: states a fraction of a step apart (the graph's lockstep hardware often moves 2-10 ms
+    per cycle) must add up, or the warm start and the OR decay would stand still."""
+
+    def __init__(self, timestep: float):
+        self.timestep = timestep
+        self.time: float | None = None  # the time the steps so far have reached
+
+    def reset(self) -> None:
+        self.time = None
+
+    def advance(self, t: float) -> int:
+        """Steps from the last call's time to t (0 at the first call or when t went back)."""
+        if self.time is None or t < self.time - self.timestep:  # first state, or a reset
+            self.time = t
+            return 0
+        steps = max(0, int(round((t - self.time) / self.timestep)))
+        self.time += steps * self.timestep
+        return steps
+
+
 class PackingMPC:
     def __init__(self, scene: Scene, options: MPCOptions | None = None,
                  weights: Weights | None = None):
@@ -71,7 +93,7 @@ class PackingMPC:
         self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
                               options.derivative_interval, options.threads)
         self.task: PackingTask | None = None
-        self._last_time: float | None = None
+        self._steps_clock = StepClock(options.timestep)
         self._data = mujoco.MjData(self.world.model)
 
     def set_goal(self, pack_position: np.ndarray, collision_objects: list[str],
@@ -105,7 +127,7 @@ class PackingMPC:
         self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside,
                                 yaw_axis)
         self.optimizer.reset_controls()
-        self._last_time = None
+        self._steps_clock.reset()
 
     def full_state(self, measured: MeasuredState) -> np.ndarray:
         """The nominal model's state from measurements (objects missing from them keep the
@@ -145,9 +167,7 @@ class PackingMPC:
             raise RuntimeError("no goal: call set_goal first")
         x0 = self.full_state(measured)
         dt = self.options.timestep
-        elapsed = 0 if self._last_time is None else int(round((measured.time - self._last_time)
-                                                              / dt))
-        self._last_time = measured.time
+        elapsed = self._steps_clock.advance(measured.time)
         held = self.held_position(x0)
         held_xaxis = self._data.xmat[self.world.held_body].reshape(3, 3)[:, 0].copy()
         self.task.choose_yaw_axis(held_xaxis, float(measured.q[6]))

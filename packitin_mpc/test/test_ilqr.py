@@ -99,3 +99,23 @@ def test_closed_loop_reaches_the_base_through_contact_with_a_can_in_the_way(held
     assert max(peak_force) > 1.0  # it touched the can on the way down
     assert result.final_distance < 0.05
     assert mpc.task.inside(mpc.held_position(mpc.full_state(loop.measure())))
+
+
+def test_states_a_fraction_of_a_step_apart_add_up_to_whole_steps():
+    """The warm start and the OR decay follow time even when the MPC plans from states closer
+    together than its step (the graph's lockstep hardware moves 2-10 ms between cycles)."""
+    from packitin_mpc.controller import StepClock
+
+    dt = 0.006
+    for increment in (0.002, 0.0025, 0.004, 0.009, 0.0131):
+        clock = StepClock(dt)
+        t, total = 1.0, clock.advance(1.0)
+        for _ in range(400):
+            t += increment
+            total += clock.advance(t)
+        assert abs(total - (t - 1.0) / dt) <= 1.0, increment
+    clock = StepClock(dt)
+    clock.advance(5.0)
+    assert clock.advance(5.1) == 17
+    assert clock.advance(0.5) == 0, "a reset (time went back) counts nothing"
+    assert clock.advance(0.5 + 3 * dt) == 3

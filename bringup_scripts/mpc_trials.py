@@ -124,7 +124,7 @@ def run_scene(job: dict) -> dict:
                           "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
                                       for n in G}})
 
-    loop = ClosedLoop(emulator, mpc)
+    loop = ClosedLoop(emulator, mpc, cycle=job["cycle"])
     result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
     held = mpc.held_position(mpc.full_state(loop.measure()))
     mpc.optimizer.close()
@@ -170,20 +170,23 @@ def main() -> None:
                         help="MPCOptions / thresholds.* override (repeatable)")
     parser.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
                         help="PlannerSettings override, e.g. object_padding=0.006 (repeatable)")
+    parser.add_argument("--cycle", type=float, default=0.04,
+                        help="s of sim time per MPC cycle (each plan reaches the robot a "
+                             "cycle after its state)")
     parser.add_argument("--trace", default="", help="write per-cycle traces to this folder")
     parser.add_argument("--no-yaw", action="store_true",
                         help="goal without the planner's yaw (position only)")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(args.scenes))
-    if not seeds or args.jobs < 1:
-        raise SystemExit("mpc_trials: no seeds, or --jobs < 1")
+    if not seeds or args.jobs < 1 or not 0.001 <= args.cycle <= 1.0:
+        raise SystemExit("mpc_trials: no seeds, --jobs < 1, or --cycle outside [0.001, 1] s")
     mpc_options(args.set, 1)  # bad overrides fail before any work
     planner_settings(args.planner_set)
     threads = args.threads or max(1, 2 // args.jobs)
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
-                 trace=args.trace, no_yaw=args.no_yaw)
+                 trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",

@@ -24,6 +24,10 @@ mpc:
       fine_tune_tolerance: 0.015   # m, 3D distance to the pack pose that ends FINE-TUNE
       # Beyond the paper: the pack pose's yaw must also be reached (G collides at that yaw).
       pre_pack_yaw_tolerance: 0.2  # rad, yaw error (modulo a half turn) that ends PRE-PACK
+      stall_time: 1.5              # s of INSERT without getting stall_progress lower: lift
+      stall_progress: 0.005        # m   back to the pre-pack pose and insert again
+      retry_tolerance: 0.01        # m, x-y distance to the pre-pack pose that ends a retry's PRE-PACK
+      max_retries: 3               # per goal; 0 = never retry (the paper)
     time_limit: 20.0               # s of sim time when a goal's time_limit is 0 (the paper's)
     continue_to_done: false        # false: succeed and hold at FINE-TUNE (the paper's success)
     log_throttle: 2.0              # s between two warnings of the same kind

@@ -125,7 +125,7 @@ class PackingMPC:
         repulsed = tuple(names.index(n) for n in collision_objects if n in names)
         inside = lambda p: bool(np.all(np.abs(container.world_to_container(p)[:2]) <= half))
         self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside,
-                                yaw_axis)
+                                yaw_axis, self.options.timestep)
         self.optimizer.reset_controls()
         self._steps_clock.reset()
 

@@ -226,6 +226,17 @@ class MpcNode(Node):
                                      th.pre_pack_yaw_tolerance, "rad, yaw error (modulo a half "
                                      "turn) to the pack pose that still ends PRE-PACK", low=1e-3,
                                      high=3.2),
+            stall_time=p("thresholds.stall_time", th.stall_time, "s an INSERT may go without "
+                         "getting stall_progress lower before it lifts back to the pre-pack "
+                         "pose and retries", low=0.01, high=1e6),
+            stall_progress=p("thresholds.stall_progress", th.stall_progress, "m lower that "
+                             "counts as progress in INSERT", low=0.0, high=1.0),
+            retry_tolerance=p("thresholds.retry_tolerance", th.retry_tolerance, "m, x-y "
+                              "distance to the pre-pack pose that ends a retry's PRE-PACK",
+                              low=1e-4, high=1.0),
+            max_retries=p("thresholds.max_retries", th.max_retries, "stalled INSERTs retried "
+                          "from the pre-pack pose per goal; 0 = never (the paper)", low=0,
+                          high=100),
             time_limit=p("time_limit", 20.0, "s of sim time for a goal whose time_limit is 0 "
                          "(the paper's 20 s)", low=0.01, high=1e6),
             continue_to_done=p("continue_to_done", False, "after FINE-TUNE is reached (success), "
@@ -247,7 +258,9 @@ class MpcNode(Node):
             thresholds=StageThresholds(
                 float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
                 float(prm["base_tolerance"]), float(prm["fine_tune_tolerance"]),
-                float(prm["pre_pack_yaw_tolerance"])))
+                float(prm["pre_pack_yaw_tolerance"]), float(prm["stall_time"]),
+                float(prm["stall_progress"]), float(prm["retry_tolerance"]),
+                int(prm["max_retries"])))
         self.weights_file = prm["weights_file"] or default_weights_file()
         self.weights = load_weights(self.weights_file)  # a bad file is a start-up error
         self.catalogue = load_catalogue(prm["catalogue_file"] or None)

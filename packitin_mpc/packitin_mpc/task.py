@@ -7,7 +7,10 @@ INSERT: go for the pack pose with the obstacle repulsion of G; done when the hel
 FINE_TUNE: refine towards the pack pose until within fine_tune_tolerance (3D); then DONE.
 
 Beyond the paper, a goal may carry the pack pose's yaw: PRE-PACK then also ends only within
-pre_pack_yaw_tolerance of it.
+pre_pack_yaw_tolerance of it. And an INSERT that stalls (no lower by stall_progress for
+stall_time) goes back to PRE-PACK, up to max_retries times: the carton lifts, lines up over the
+pack pose within retry_tolerance and inserts again (a carton that caught a neighbour's rim
+stayed on it until the time limit; more iterations per second of the MPC made that likelier).
 """
 
 from __future__ import annotations
@@ -32,6 +35,15 @@ class StageThresholds:
     # yaw. G comes from the planner's pose with its yaw: a carton turned by 90 degrees covers
     # a different footprint.
     pre_pack_yaw_tolerance: float = 0.2
+    # Beyond the paper: an INSERT that gets no lower by stall_progress for stall_time s (the
+    # carton resting on a neighbour's rim, or the MPC's model predicting it would) lifts back
+    # to the pre-pack height (within pre_pack_tolerance below it), this time over the pack
+    # pose to within retry_tolerance in x and y, and inserts again; at
+    # most max_retries times a goal. 0 retries: the paper's behaviour.
+    stall_time: float = 1.5
+    stall_progress: float = 0.005
+    retry_tolerance: float = 0.01
+    max_retries: int = 3
 
 
 class PackingTask:
@@ -39,8 +51,9 @@ class PackingTask:
 
     def __init__(self, pack_position: np.ndarray, repulsed: tuple[int, ...],
                  thresholds: StageThresholds = StageThresholds(), inside=None,
-                 yaw_axis: np.ndarray | None = None):
-        """inside(p) -> bool: whether a held-object position is over the container's floor;
+                 yaw_axis: np.ndarray | None = None, timestep: float = 0.006):
+        """timestep: s per MPC model step (the unit of update's elapsed_steps).
+        inside(p) -> bool: whether a held-object position is over the container's floor;
         reaching the pack height anywhere else is not reaching the base."""
         self.inside = inside or (lambda p: True)
         self.pack_position = np.asarray(pack_position, float)
@@ -48,8 +61,12 @@ class PackingTask:
         self.thresholds = thresholds
         self.yaw_axis = None if yaw_axis is None else np.asarray(yaw_axis, float)
         self._yaw_chosen = False
+        self.timestep = timestep
         self.stage = PRE_PACK
         self.insert_steps = 0  # MPC model steps spent in INSERT (drives the OR decay)
+        self.retries = 0       # INSERTs that stalled and went back to the pre-pack pose
+        self._lowest = np.inf  # the lowest held height of this INSERT ...
+        self._stalled_steps = 0  # ... and the steps since it last got stall_progress lower
 
     @property
     def pre_pack_position(self) -> np.ndarray:
@@ -90,17 +107,35 @@ class PackingTask:
         p = np.asarray(held_position, float)
         th = self.thresholds
         offset = p - self.pre_pack_position
-        if self.stage == PRE_PACK and np.hypot(offset[0], offset[1]) < th.pre_pack_tolerance \
-                and offset[2] < th.pre_pack_tolerance \
-                and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
-            # Within the tolerance of the pre-pack pose, or below it over the same spot: on
-            # generated scenes the carton sank below the pre-pack height on its way (PRE-PACK's
-            # z weight is 0.1), reached the pack pose itself and stayed in PRE-PACK to time out.
+        retrying = self.retries > 0
+        tolerance = th.retry_tolerance if retrying else th.pre_pack_tolerance
+        # Within the tolerance of the pre-pack pose, or below it over the same spot: on
+        # generated scenes the carton sank below the pre-pack height on its way (PRE-PACK's
+        # z weight is 0.1), reached the pack pose itself and stayed in PRE-PACK to time out.
+        # A retry comes from below: it must be back up near the pre-pack height.
+        height_ok = offset[2] > -th.pre_pack_tolerance if retrying \
+            else offset[2] < th.pre_pack_tolerance
+        at_base = p[2] - self.pack_position[2] < th.base_tolerance and self.inside(p)
+        if self.stage == PRE_PACK and retrying and at_base \
+                and np.hypot(offset[0], offset[1]) < th.pre_pack_tolerance:
+            self.stage = FINE_TUNE  # the carton came loose on its way up and went down
+        elif self.stage == PRE_PACK and np.hypot(offset[0], offset[1]) < tolerance \
+                and height_ok and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
             self.stage = INSERT
+            self._lowest, self._stalled_steps = p[2], 0
         elif self.stage == INSERT:
-            self.insert_steps += max(0, int(elapsed_steps))
-            if p[2] - self.pack_position[2] < th.base_tolerance and self.inside(p):
+            steps = max(0, int(elapsed_steps))
+            self.insert_steps += steps
+            if at_base:
                 self.stage = FINE_TUNE
+            elif p[2] < self._lowest - th.stall_progress:
+                self._lowest, self._stalled_steps = p[2], 0
+            else:
+                self._stalled_steps += steps
+                if self._stalled_steps * self.timestep >= th.stall_time \
+                        and self.retries < th.max_retries:
+                    self.retries += 1
+                    self.stage = PRE_PACK
         if self.stage == FINE_TUNE and self.distance(p) < th.fine_tune_tolerance:
             self.stage = DONE
         return self.stage

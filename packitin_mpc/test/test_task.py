@@ -1,0 +1,68 @@
+"""The task's stages beyond the paper: a stalled INSERT lifts back and retries, a bounded
+number of times."""
+
+import numpy as np
+
+from packitin_mpc.task import FINE_TUNE, INSERT, PRE_PACK, PackingTask, StageThresholds
+
+PACK = np.array([0.55, 0.0, 0.0625])
+DT = 0.006
+
+
+def _inserting(thresholds=None) -> PackingTask:
+    task = PackingTask(PACK, (), thresholds or StageThresholds(), timestep=DT)
+    assert task.update(task.pre_pack_position) == INSERT
+    return task
+
+
+def _hold(task, position, seconds) -> list[str]:
+    """Stages over `seconds` of MPC cycles of 40 ms at one held position."""
+    return [task.update(position, elapsed_steps=7) for _ in range(int(seconds / 0.042))]
+
+
+def test_an_insert_that_keeps_descending_never_retries():
+    task = _inserting()
+    z = task.pre_pack_position[2]
+    while z > PACK[2] + 0.02:
+        z -= 0.001  # 1 mm per 40 ms cycle: 2.5 cm/s
+        assert task.update(PACK + [0, 0, z - PACK[2]], elapsed_steps=7) == INSERT
+    assert task.retries == 0
+
+
+def test_a_stalled_insert_lifts_back_and_needs_the_tight_tolerance_to_insert_again():
+    task = _inserting()
+    th = task.thresholds
+    stuck = PACK + [0.0, 0.02, 0.066]  # resting on a neighbour's rim, 2 cm off in y
+    stages = _hold(task, stuck, th.stall_time + 0.2)
+    assert stages[0] == INSERT and stages[-1] == PRE_PACK and task.retries == 1
+    assert _hold(task, stuck, 0.2)[-1] == PRE_PACK, "still low: not back up yet"
+    up_but_off = task.pre_pack_position + [0.0, 2 * th.retry_tolerance, 0.0]
+    assert task.update(up_but_off) == PRE_PACK, "the first tolerance would do; a retry's not"
+    assert task.update(task.pre_pack_position + [0.0, 0.5 * th.retry_tolerance, -0.02]) == INSERT
+    assert task.update(PACK + [0.03, 0.0, 0.5 * th.base_tolerance]) == FINE_TUNE
+
+
+def test_retries_stop_after_max_retries_and_zero_is_the_papers_behaviour():
+    th = StageThresholds(max_retries=2)
+    task = _inserting(th)
+    stuck = PACK + [0.0, 0.0, 0.066]
+    for _ in range(3):
+        _hold(task, stuck, th.stall_time + 0.1)
+        if task.stage == PRE_PACK:
+            task.update(task.pre_pack_position)
+    assert task.retries == 2 and task.stage == INSERT
+    paper = _inserting(StageThresholds(max_retries=0))
+    assert set(_hold(paper, stuck, 3 * th.stall_time)) == {INSERT}
+
+
+def test_a_retry_that_reaches_the_base_on_its_way_counts_as_reaching_it():
+    task = _inserting()
+    th = task.thresholds
+    stuck = PACK + [0.0, 0.01, 0.066]
+    _hold(task, stuck, th.stall_time + 0.1)
+    assert task.stage == PRE_PACK and task.retries == 1
+    assert task.update(PACK + [0.0, 0.02, 0.5 * th.base_tolerance]) == FINE_TUNE
+    beside = _inserting()
+    _hold(beside, stuck, th.stall_time + 0.1)
+    outside = PACK + [2 * th.pre_pack_tolerance, 0.0, 0.5 * th.base_tolerance]
+    assert beside.update(outside) == PRE_PACK, "at the height, but not over the pack pose"

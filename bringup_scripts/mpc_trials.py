@@ -10,6 +10,11 @@ line. Usage:
 
   mpc_trials.py [--seeds 0-3,7 | --scenes N] [--jobs 2] [--time-limit 20] [--held-mode rigid]
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
+                [--cycle 0.04]
+
+--cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
+cycle after its state): 0.04 s by default; the graph in lockstep gives about 0.02 s, in real
+time on two cores about 0.14 s.
 """
 
 from __future__ import annotations

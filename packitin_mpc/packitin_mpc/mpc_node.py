@@ -656,6 +656,13 @@ class MpcNode(Node):
                 return True
             plan = mpc.plan(measured)
         self.cycles += 1
+        if plan.stage != episode.stage:
+            retry = episode.stage == INSERT and plan.stage == PRE_PACK
+            self.get_logger().info(
+                f"stage {episode.stage} -> {plan.stage}" + (
+                    f": INSERT stalled, lifting back to retry ({mpc.task.retries} of "
+                    f"{mpc.task.thresholds.max_retries})" if retry else "")
+                + f", held object at {np.round(plan.held_position, 3).tolist()}")
         episode.stage, episode.held_position = plan.stage, plan.held_position
         episode.reached_fine_tune |= plan.stage in (FINE_TUNE, DONE)
 

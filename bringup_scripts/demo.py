@@ -2,7 +2,7 @@
 """The PackItIn demo: pack the carton into a generated, partly full crate, in simulation.
 
     demo.py [--out DIR] [--seed N] [--profile ideal|realistic] [--method packitin]
-            [--params graph.yaml] [--lockstep] [--no-video]
+            [--params graph.yaml] [--realtime] [--no-video]
 
 Starts the whole graph as processes (MuJoCo hardware, estimator, planner, MPC, recorder) on
 generated scene N, waits for it, asks /plan_placement for a pose, runs the /pack_object goal
@@ -10,6 +10,11 @@ and stops everything. Then, from the recorded bag alone, writes DIR/before.png a
 DIR/after.png (overhead, like the paper's scene figure) and DIR/run.mp4, and prints the outcome,
 the paper's metrics, the timings and where the files are. Exit code 0 when the carton reached
 the container base (FINE-TUNE, the paper's success), 1 otherwise, 2 on bad arguments.
+
+Physics runs in lockstep with the MPC by default (it waits for each plan, so the outcome does
+not depend on how fast the machine is); --realtime paces it by the wall clock instead, where
+the MPC replans as often as the machine lets it (about 7 times a second on two cores, with the
+whole graph running: too few for some scenes).
 """
 
 from __future__ import annotations
@@ -40,8 +45,10 @@ def parse_args(argv):
     parser.add_argument("--method", default="packitin",
                         help="packitin | uninformed_physics | uninformed_pose")
     parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
-    parser.add_argument("--lockstep", action="store_true",
-                        help="physics waits for the MPC (deterministic, slower than real time)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="physics paced by the wall clock, not waiting for the MPC (the "
+                             "default, lockstep, makes the outcome independent of the "
+                             "machine's speed)")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--no-video", action="store_true")
     return parser.parse_args(argv)
@@ -60,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, yaml.YAMLError) as error:
             fail(f"cannot read {args.params}: {error}", 2)
     try:
-        overrides = trial.graph_overrides(args.profile, args.method, args.lockstep, extra)
+        overrides = trial.graph_overrides(args.profile, args.method, not args.realtime, extra)
     except ValueError as error:
         fail(str(error), 2)
     overrides.setdefault("hardware", {})["scene_seed"] = args.seed
@@ -90,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         with ros_isolation.NodeProcesses(env, out / "logs") as processes:
             graph.start_processes(processes, overrides, record=bag, custom_data=custom)
             try:
-                graph.wait_until_up(timeout=120.0, cancelled=lambda: bool(stop))
+                graph.wait_until_up(timeout=120.0, cancelled=lambda: bool(stop),
+                                    estimates=args.realtime)
             except TimeoutError as error:
                 fail(f"{error} (logs in {out / 'logs'})")
             except KeyboardInterrupt:
@@ -98,9 +106,11 @@ def main(argv: list[str] | None = None) -> int:
             up = time.monotonic() - started
             print(f"graph up in {up:.1f} s (ROS_DOMAIN_ID={domain}, LOCALHOST); "
                   f"scene seed {args.seed}, profile {args.profile}, method {args.method}")
-            runner = trial.TrialRunner()
+            runner = trial.TrialRunner(lockstep=not args.realtime)
             try:
                 runner._wait(lambda: runner.scene is not None, 30.0, "/scene")
+                if not args.realtime:  # sim time stands still: settle the scene by stepping
+                    runner.reset(args.seed)
                 plan = runner.plan(args.method, args.seed)
                 p = plan.pack_pose.pose.position
                 print(f"plan: pack at ({p.x:.3f}, {p.y:.3f}, {p.z:.3f}), pushing "

@@ -29,6 +29,9 @@ def load_profiles(path: Path = PROFILES_FILE) -> dict:
     return yaml.safe_load(Path(path).read_text())
 
 
+LOCKSTEP_LEAD = 0.04  # s, hardware.yaml's lockstep_lead
+
+
 def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | None = None,
                     profiles: dict | None = None) -> dict:
     """{node: {parameter: value}} for a profile and a method, over the nodes' own YAML."""
@@ -40,10 +43,15 @@ def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | Non
     overrides = {node: dict(values) for node, values in profiles[profile].items()}
     if method == "uninformed_physics":
         overrides.setdefault("mpc", {})["uninformed_physics"] = True
-    if lockstep:
-        overrides.setdefault("hardware", {})["mode"] = "lockstep"
     for node, values in (extra or {}).items():
         overrides.setdefault(node, {}).update(values)
+    if lockstep:
+        overrides.setdefault("hardware", {}).setdefault("mode", "lockstep")
+        # One plan per lockstep_lead of sim time, from the state the hardware waits at: the
+        # MPC as if it replanned at 25 Hz in real time (planning from every newer state, it
+        # replanned ~48 times per sim second, a third of them from the same state).
+        lead = float(overrides["hardware"].get("lockstep_lead", LOCKSTEP_LEAD))
+        overrides.setdefault("mpc", {}).setdefault("min_state_advance", lead - 0.0025)
     return overrides
 
 

@@ -210,6 +210,30 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
     assert len(client.trajectories) == count
 
 
+def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_state(
+        in_process_graph, tmp_path):
+    """Under a lockstep simulator the MPC plans once per lockstep_lead of sim time, from the
+    state the hardware waits at (planning from every newer state, a third of the plans came
+    from the state of the plan before)."""
+    graph = in_process_graph
+    path = SCENE.save(tmp_path / "scene.yaml")
+    graph.add(HardwareNode(context=graph.context, parameter_overrides=[
+        Parameter("scene_file", value=str(path)), Parameter("held_mode", value="rigid"),
+        Parameter("mode", value="lockstep"), Parameter("lockstep_lead", value=0.04)]))
+    mpc = start_mpc(graph, min_state_advance=0.0375)
+    client = Client(graph)
+    wait_ready(graph, mpc)
+    response = client.result(client.send(), timeout=120.0)
+    assert response.result.outcome == TaskStatus.OUTCOME_SUCCESS, response.result.message
+    stamps = np.array([from_time(t.header.stamp) for t in client.plans()])
+    gaps = np.diff(stamps)
+    assert len(gaps) >= 20
+    assert gaps.min() >= 0.0375 - 1e-9, gaps.min()
+    assert np.median(gaps) <= 0.042, np.median(gaps)  # not slower than the lead either
+    print(f"{len(stamps)} plans, gaps {gaps.min() * 1e3:.1f}-{gaps.max() * 1e3:.1f} ms, "
+          f"median {np.median(gaps) * 1e3:.1f} ms, {response.result.execution_time:.2f} s")
+
+
 def test_without_a_scene_or_state_goals_are_rejected_and_nothing_is_published(
         in_process_graph):
     graph = in_process_graph

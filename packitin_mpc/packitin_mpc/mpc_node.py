@@ -94,6 +94,7 @@ QUATERNION_TOLERANCE = 0.05  # | |q| - 1 | beyond which an object orientation is
 REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is averaged
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
 BAD_STATE_RETRY = 0.02       # s of wall time before retrying after a skipped cycle
+ADVANCE_POLL = 0.0005        # s of wall time between looks for a state min_state_advance on
 
 
 # ---- thread-safe inputs ----------------------------------------------------------------------
@@ -140,6 +141,7 @@ class Episode:
     task: object                          # the PackingTask set_goal made for this goal
     goal_handle: object = None
     start_time: float | None = None       # s (sim): the first cycle's state stamp
+    planned_from: float | None = None     # s (sim): the stamp of the last state planned from
     execution_time: float = 0.0
     stage: str = PRE_PACK
     reached_fine_tune: bool = False
@@ -200,6 +202,12 @@ class MpcNode(Node):
                                  "tracked"),
             object_state_topic=p("object_state_topic", "/estimator/objects", "object states "
                                  "(ObjectStateArray): the estimator's, or /ground_truth/objects"),
+            min_state_advance=p("min_state_advance", 0.0, "s of sim time the joint state "
+                                "must advance past the last one planned from before the next "
+                                "cycle; 0 = plan continuously from the newest state. Under a "
+                                "lockstep simulator (lockstep_lead 0.04) 0.0375 gives one plan "
+                                "per 40 ms, as a 25 Hz MPC in real time",
+                                low=0.0, high=10.0),
             state_timeout=p("state_timeout", 0.25, "s: the joint state is stale when none "
                             "arrived for this long (wall time); the object states are stale "
                             "when their stamp is this far from the joint state's (sim time)",
@@ -647,6 +655,12 @@ class MpcNode(Node):
             return False
         self._last_good_q = joints.q.copy()
         self._last_hold = -math.inf
+        advance = float(self.params["min_state_advance"])
+        if advance > 0.0 and episode.planned_from is not None \
+                and joints.stamp < episode.planned_from + advance:
+            time.sleep(ADVANCE_POLL)  # not a bad state: the simulator has not got there yet
+            return True
+        episode.planned_from = joints.stamp
 
         poses = {n: objects.poses[n] for n in model_objects}
         velocities = {n: objects.velocities[n] for n in model_objects}

@@ -95,6 +95,8 @@ REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is aver
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
 BAD_STATE_RETRY = 0.02       # s of wall time before retrying after a skipped cycle
 ADVANCE_POLL = 0.0005        # s of wall time between looks for a state min_state_advance on
+ADVANCE_WAIT = 0.5           # s of wall time after which the MPC plans anyway (a simulator
+                             # that refused the last plan waits for a newer one: no deadlock)
 
 
 # ---- thread-safe inputs ----------------------------------------------------------------------
@@ -142,6 +144,7 @@ class Episode:
     goal_handle: object = None
     start_time: float | None = None       # s (sim): the first cycle's state stamp
     planned_from: float | None = None     # s (sim): the stamp of the last state planned from
+    planned_at: float = 0.0               # s (monotonic wall time) of that cycle
     execution_time: float = 0.0
     stage: str = PRE_PACK
     reached_fine_tune: bool = False
@@ -657,10 +660,11 @@ class MpcNode(Node):
         self._last_hold = -math.inf
         advance = float(self.params["min_state_advance"])
         if advance > 0.0 and episode.planned_from is not None \
-                and joints.stamp < episode.planned_from + advance:
+                and joints.stamp < episode.planned_from + advance \
+                and time.monotonic() - episode.planned_at < ADVANCE_WAIT:
             time.sleep(ADVANCE_POLL)  # not a bad state: the simulator has not got there yet
             return True
-        episode.planned_from = joints.stamp
+        episode.planned_from, episode.planned_at = joints.stamp, time.monotonic()
 
         poses = {n: objects.poses[n] for n in model_objects}
         velocities = {n: objects.velocities[n] for n in model_objects}

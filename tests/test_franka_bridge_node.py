@@ -291,8 +291,10 @@ def test_mocap_bodies_go_invalid_when_their_poses_stop(setup):
     tuna = next(b for b in frame.bodies if b.name == "tuna_can")
     assert (tuna.pose.position.x, tuna.pose.position.z) == pytest.approx((0.58, 0.03))
     del franka.poses["tuna_can"]
-    frame = ours.wait("/mocap/frames", lambda m: not valid(m)["tuna_can"])
-    assert valid(frame)["soup_can"]
+    # A stall of the test's executor beyond mocap.timeout (seen under CI load) rightly marks
+    # every body invalid for a frame: wait for the tuna can gone and the soup can still seen.
+    frame = ours.wait("/mocap/frames", lambda m: not valid(m)["tuna_can"]
+                      and valid(m)["soup_can"])
     tuna = next(b for b in frame.bodies if b.name == "tuna_can")
     assert tuna.pose.position.x == pytest.approx(0.58)  # the last pose, marked invalid
 

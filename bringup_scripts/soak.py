@@ -98,12 +98,11 @@ def same_scene_change(trials: list[dict], t_warm: float) -> dict:
     wall time that hold different scenes differ by more than any drift. None without two
     passes."""
     rated = [t for t in trials if t["t"] >= t_warm and t.get("replan_rate")]
-    seeds = sorted({t["seed"] for t in rated})
     first, last = {}, {}
     for t in rated:
         first.setdefault(t["seed"], t["replan_rate"])
         last[t["seed"]] = t["replan_rate"]
-    paired = [s for s in seeds if sum(t["seed"] == s for t in rated) >= 2]
+    paired = [s for s, n in Counter(t["seed"] for t in rated).items() if n >= 2]
     if not paired:
         return {"scenes": 0, "first_pass": None, "last_pass": None, "change": None}
     ratios = [last[s] / first[s] for s in paired]

@@ -119,13 +119,15 @@ class Client:
         return bool(self.statuses) and text in self.statuses[-1].message
 
 
-def start_hardware(graph, tmp_path):
-    """The emulated robot in real time (free-space reaching succeeded in tries at 8 Hz
-    replanning as well as at the usual 15-25 Hz, so machine load does not decide the test)."""
+def start_hardware(graph, tmp_path, **parameters):
+    """The emulated robot, by default in real time (free-space reaching succeeded in tries at
+    8 Hz replanning as well as at the usual 15-25 Hz, so machine load does not decide the
+    test)."""
     path = SCENE.save(tmp_path / "scene.yaml")
+    parameters = {"mode": "realtime", "speed_factor": 1.0, **parameters}
     return graph.add(HardwareNode(context=graph.context, parameter_overrides=[
         Parameter("scene_file", value=str(path)), Parameter("held_mode", value="rigid"),
-        Parameter("mode", value="realtime"), Parameter("speed_factor", value=1.0)]))
+        *(Parameter(name, value=value) for name, value in parameters.items())]))
 
 
 def start_mpc(graph, object_topic: str = "/ground_truth/objects", **parameters) -> MpcNode:
@@ -216,10 +218,7 @@ def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_s
     state the hardware waits at (planning from every newer state, a third of the plans came
     from the state of the plan before)."""
     graph = in_process_graph
-    path = SCENE.save(tmp_path / "scene.yaml")
-    graph.add(HardwareNode(context=graph.context, parameter_overrides=[
-        Parameter("scene_file", value=str(path)), Parameter("held_mode", value="rigid"),
-        Parameter("mode", value="lockstep"), Parameter("lockstep_lead", value=0.04)]))
+    start_hardware(graph, tmp_path, mode="lockstep", lockstep_lead=0.04)
     mpc = start_mpc(graph, min_state_advance=0.0375)
     client = Client(graph)
     wait_ready(graph, mpc)

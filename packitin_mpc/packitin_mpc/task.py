@@ -107,6 +107,7 @@ class PackingTask:
         p = np.asarray(held_position, float)
         th = self.thresholds
         offset = p - self.pre_pack_position
+        sideways = np.hypot(offset[0], offset[1])
         retrying = self.retries > 0
         tolerance = th.retry_tolerance if retrying else th.pre_pack_tolerance
         # Within the tolerance of the pre-pack pose, or below it over the same spot: on
@@ -116,10 +117,9 @@ class PackingTask:
         height_ok = offset[2] > -th.pre_pack_tolerance if retrying \
             else offset[2] < th.pre_pack_tolerance
         at_base = p[2] - self.pack_position[2] < th.base_tolerance and self.inside(p)
-        if self.stage == PRE_PACK and retrying and at_base \
-                and np.hypot(offset[0], offset[1]) < th.pre_pack_tolerance:
+        if self.stage == PRE_PACK and retrying and at_base and sideways < th.pre_pack_tolerance:
             self.stage = FINE_TUNE  # the carton came loose on its way up and went down
-        elif self.stage == PRE_PACK and np.hypot(offset[0], offset[1]) < tolerance \
+        elif self.stage == PRE_PACK and sideways < tolerance \
                 and height_ok and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
             self.stage = INSERT
             self._lowest, self._stalled_steps = p[2], 0

@@ -60,8 +60,9 @@ def main() -> None:
     results = [measure(scene, args.interval, args.cycles), measure(scene, 1, args.cycles)]
     for r in results:
         print(f"derivatives every {r['interval']:2d} step(s): {r['iteration_ms']:6.1f} ms per "
-              f"iteration (FD {r['derivatives_ms']:.1f}, backward {r['backward_ms']:.1f}, "
-              f"rollouts {r['rollouts_ms']:.1f}) -> {r['replans_per_s']:.1f} replans/s")
+              f"iteration (rollout + FD {r['derivatives_ms']:.1f}, backward "
+              f"{r['backward_ms']:.1f}, line search {r['rollouts_ms']:.1f}) -> "
+              f"{r['replans_per_s']:.1f} replans/s")
     default, every_step = results
     speedup = every_step["iteration_ms"] / default["iteration_ms"]
     print(f"skipping speed-up: {speedup:.2f}x")

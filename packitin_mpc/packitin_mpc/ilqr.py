@@ -1,21 +1,25 @@
 """iLQR over MuJoCo with finite-difference derivatives, built for contact-rich MPC.
 
-The optimiser state is reduced to what is stable under finite differences (see the notes'
-pitfall 1): the arm's joints and the container objects' positions, with their velocities
-(x = [q_arm, p_objects, qd_arm, v_objects]); the objects' rotational degrees of freedom are
-simulated but left out of the optimiser state. Per iteration:
+The optimiser state is reduced to what is stable under finite differences (the resting
+objects' angular degrees of freedom make A explosive at eps 1e-6): the arm's joints and the
+container objects' positions, with their velocities (x = [q_arm, p_objects, qd_arm,
+v_objects]); the objects' rotational degrees of freedom are simulated but left out of the
+optimiser state. Per iteration:
 
-1. the nominal controls are rolled out from the current state (mujoco.rollout);
+1. the nominal controls are rolled out from the current state, step by step;
 2. dynamics and sensor derivatives come from mjd_transitionFD at every k-th step (the paper's
-   set-interval derivative skipping) on a thread pool, linearly interpolated in between;
+   set-interval derivative skipping) on a thread pool, linearly interpolated in between; the
+   pool starts on each knot as soon as the nominal rollout has reached it;
 3. a backward pass with Levenberg-Marquardt regularisation on Q_uu;
 4. a line search over step sizes whose candidate controls follow the linearised feedback
-   (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out in one batch;
-   the best strictly better candidate is accepted, otherwise the regulariser grows.
+   (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out one candidate per
+   worker at a time from the largest step down; the best strictly better candidate of the
+   first round that has one is accepted, otherwise the regulariser grows.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -56,9 +60,9 @@ class IterationStats:
     cost_reduction: float
     step_size: float           # accepted alpha, 0 when nothing was accepted
     regularization: float
-    derivative_time: float
-    backward_time: float
-    rollout_time: float
+    derivative_time: float     # the nominal rollout and the derivatives along it (overlapped)
+    backward_time: float       # cost derivatives and the backward pass
+    rollout_time: float        # the line search
     total_time: float
 
 
@@ -77,8 +81,7 @@ class ILQR:
         self.nstate = mujoco.mj_stateSize(m, FULL_STATE)
         positions = list(world.arm_dof) + [int(d) + i for d in world.object_dof
                                            for i in range(3)]
-        self.position_dofs = np.array(positions, dtype=int)
-        self.reduced = np.concatenate([self.position_dofs, m.nv + self.position_dofs])
+        self.reduced = np.concatenate([positions, m.nv + np.array(positions, dtype=int)])
         self.nx = self.reduced.size
         n_arm = len(world.arm_dof)
         half = self.nx // 2
@@ -99,16 +102,23 @@ class ILQR:
         self.cost = TaskCost(weights, np.array([0.0, 0.0, -held_mass * 9.81]), self.nx)
         self.u_low, self.u_high = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1]
 
+        self._knots = sorted(set(range(0, self.T, self.interval)) | {self.T - 1, self.T})
+        self._over_controls = Interpolation(self._knots, self.T)     # A, B: steps 0..T-1
+        self._over_states = Interpolation(self._knots, self.T + 1)   # C, D: steps 0..T
+
         self.threads = max(1, int(threads))
         self._datas = [mujoco.MjData(m) for _ in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        self._rollout = rollout.Rollout(nthread=self.threads if self.threads > 1 else 0)
-        self._rollout_datas = [mujoco.MjData(m) for _ in range(max(1, self.threads))]
+        # One single-threaded Rollout per worker, fed from the pool: for the line search's few
+        # candidates this measured 1.4x faster than one Rollout with its own threads.
+        self._rollouts = [rollout.Rollout(nthread=0) for _ in range(self.threads)]
+        self._rollout_datas = [mujoco.MjData(m) for _ in range(self.threads)]
         self._scratch = mujoco.MjData(m)
 
         self.U = np.zeros((self.T, self.nu))
         self.X = np.zeros((self.T + 1, self.nstate))
         self.S = np.zeros((self.T + 1, m.nsensordata))
+        self._warmstarts = np.zeros((self.T + 1, m.nv))  # the nominal rollout's, per step
         self.K = np.zeros((self.T, self.nu, self.nx))
         self.regularization = 1e-3
         self.current_cost = np.inf
@@ -136,13 +146,10 @@ class ILQR:
         """One iLQR iteration from full state x0; the result is in U (and X, S)."""
         start = time.perf_counter()
         self.X[0] = x0
-        self._rollout_nominal()
+        A, B, Cx, Cu = self._nominal_and_derivatives()
+        derivative_time = time.perf_counter() - start
         quantities = self._quantities(self.X, self.S, self.U)
         cost_before = self.cost.total(quantities, target)
-
-        t0 = time.perf_counter()
-        A, B, Cx, Cu = self._derivatives()
-        derivative_time = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         keys = (("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
@@ -173,15 +180,25 @@ class ILQR:
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
-        self._rollout.close()
+        for r in self._rollouts:
+            r.close()
 
     # ---- pieces ------------------------------------------------------------------------------
     def _run_rollouts(self, x0: np.ndarray, controls: np.ndarray):
-        """Batched open-loop rollouts: controls (n, T, nu) -> states (n, T, nstate), sensors."""
-        states, sensors = self._rollout.rollout(
-            self.model, self._rollout_datas, x0[None, :], controls,
-            initial_warmstart=np.zeros((1, self.model.nv)))
-        return states, sensors
+        """Batched open-loop rollouts: controls (n, T, nu) -> states (n, T, nstate), sensors.
+        The candidates are split over the workers; the calling thread runs the first share."""
+        shares = [s for s in np.array_split(np.arange(controls.shape[0]), self.threads) if s.size]
+
+        def run(w: int):
+            return self._rollouts[w].rollout(
+                self.model, [self._rollout_datas[w]], x0[None, :], controls[shares[w]],
+                initial_warmstart=np.zeros((1, self.model.nv)))
+
+        jobs = [self._pool.submit(run, w) for w in range(1, len(shares))]
+        results = [run(0)] + [job.result() for job in jobs]
+        if len(results) == 1:
+            return results[0]
+        return (np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results]))
 
     def _terminal_sensors(self, x: np.ndarray) -> np.ndarray:
         d = self._scratch
@@ -189,10 +206,21 @@ class ILQR:
         mujoco.mj_forward(self.model, d)
         return d.sensordata.copy()
 
-    def _rollout_nominal(self) -> None:
-        states, sensors = self._run_rollouts(self.X[0], self.U[None])
-        self.X[1:] = states[0]
-        self.S[:-1] = sensors[0]
+    def _rollout_nominal(self, on_step=None) -> None:
+        """X, S and the solver warm starts of the nominal controls from X[0], one step at a
+        time (the same steps as mujoco.rollout); on_step(t) after each state X[t]."""
+        m, d = self.model, self._rollout_datas[0]
+        mujoco.mj_setState(m, d, self.X[0], FULL_STATE)
+        d.qacc_warmstart[:] = 0.0
+        for t in range(self.T):
+            self._warmstarts[t] = d.qacc_warmstart
+            d.ctrl[:] = self.U[t]
+            mujoco.mj_step(m, d)
+            self.S[t] = d.sensordata
+            mujoco.mj_getState(m, d, self.X[t + 1], FULL_STATE)
+            if on_step is not None:
+                on_step(t + 1)
+        self._warmstarts[self.T] = d.qacc_warmstart
         self.S[-1] = self._terminal_sensors(self.X[-1])
 
     def _quantities(self, X, S, U) -> TrajectoryQuantities:
@@ -212,6 +240,9 @@ class ILQR:
         m, d = self.model, self._datas[worker]
         mujoco.mj_setState(m, d, self.X[t], FULL_STATE)
         d.ctrl[:] = self.U[min(t, self.T - 1)]
+        # The solver starts where the nominal rollout's did at this step: the nominal step is
+        # reproduced, and the result does not depend on which worker computed what before.
+        d.qacc_warmstart[:] = self._warmstarts[t]
         n = 2 * m.nv + m.na
         A = np.zeros((n, n))
         B = np.zeros((n, self.nu))
@@ -257,57 +288,96 @@ class ILQR:
             A[cols, half + cols] = dt
             A[half + cols, half + cols] = 0.0  # a resting object's velocity dies out
 
-    def _derivatives(self):
-        """A, B for t < T and C (sensor/state), D (sensor/control) for t <= T, from knots."""
-        knots = sorted(set(range(0, self.T, self.interval)) | {self.T - 1, self.T})
-        if self._pool is None:
-            results = [self._fd_at(t, 0) for t in knots]
-        else:
-            # One job per worker, each over its share of the knots with its own MjData
-            # (mjd_transitionFD releases the GIL, so the workers run in parallel).
-            shares = [knots[w::self.threads] for w in range(self.threads)]
-            jobs = [self._pool.submit(lambda ts, w: [self._fd_at(t, w) for t in ts], share, w)
-                    for w, share in enumerate(shares)]
-            by_knot = {}
-            for share, job in zip(shares, jobs, strict=True):
-                by_knot.update(zip(share, job.result(), strict=True))
-            results = [by_knot[t] for t in knots]
-        A = _interpolate(knots, [r[0] for r in results], self.T)
-        B = _interpolate(knots, [r[1] for r in results], self.T)
-        C = _interpolate(knots, [r[2] for r in results], self.T + 1)
-        D = _interpolate(knots, [r[3] for r in results], self.T + 1)
+    def _nominal_and_derivatives(self):
+        """The nominal rollout, and A, B for t < T and C (sensor/state), D (sensor/control) for
+        t <= T from the knots, interpolated. The pool's workers take the knots in order and
+        start each as soon as the rollout has passed it (mjd_transitionFD and mj_step release
+        the GIL); the calling thread joins them when its rollout is done."""
+        knots, T = self._knots, self.T
+        knot_steps = set(knots)
+        results = [None] * len(knots)
+        progress = {"reached": 0, "next": 0, "stopped": False}
+        changed = threading.Condition()
+
+        def take_knots(worker: int) -> None:
+            while True:
+                with changed:
+                    i = progress["next"]
+                    if i >= len(knots):
+                        return
+                    progress["next"] = i + 1
+                    while progress["reached"] < knots[i] and not progress["stopped"]:
+                        changed.wait()
+                    if progress["stopped"]:
+                        return
+                results[i] = self._fd_at(knots[i], worker)
+
+        def reached(step: int) -> None:
+            if step in knot_steps:
+                with changed:
+                    progress["reached"] = step
+                    changed.notify_all()
+
+        helpers = [self._pool.submit(take_knots, w) for w in range(1, self.threads)] \
+            if self._pool is not None else []
+        done = False
+        try:
+            self._rollout_nominal(reached if helpers else None)
+            with changed:
+                progress["reached"] = T
+            take_knots(0)
+            done = True
+        finally:
+            if not done:  # a failure on this thread must not leave the helpers waiting
+                with changed:
+                    progress["stopped"] = True
+                    changed.notify_all()
+            for helper in helpers:
+                helper.result()
+        A = self._over_controls([r[0] for r in results])
+        B = self._over_controls([r[1] for r in results])
+        C = self._over_states([r[2] for r in results])
+        D = self._over_states([r[3] for r in results])
         return A, B, C, D
 
     def _backward(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):
         T, nx, nu = self.T, self.nx, self.nu
+        # Q's blocks from one product per step: F = [A B], Q = l + F^T V F over (x, u).
+        F = np.concatenate([A, B], axis=2)                       # (T, nx, nx + nu)
+        l_z = np.concatenate([l_x[:T], l_u], axis=1)             # (T, nx + nu)
+        l_zz = np.empty((T, nx + nu, nx + nu))
+        l_zz[:, :nx, :nx] = l_xx[:T]
+        l_zz[:, nx:, :nx] = l_ux
+        l_zz[:, :nx, nx:] = l_ux.transpose(0, 2, 1)
+        l_zz[:, nx:, nx:] = l_uu
+        eye = np.eye(nu)
+        G = np.zeros((nx + nu, nx))    # [I; K]: V_xx = G^T Q_zz G, V_x = G^T (Q_z + Q_zz g)
+        G[:nx] = np.eye(nx)
+        g = np.zeros(nx + nu)          # [0; k]
         while True:
             V_x, V_xx = l_x[T].copy(), l_xx[T].copy()
             k = np.zeros((T, nu))
             K = np.zeros((T, nu, nx))
             ok = True
+            regularization = self.regularization * eye
             for t in range(T - 1, -1, -1):
-                At, Bt = A[t], B[t]
-                Q_x = l_x[t] + At.T @ V_x
-                Q_u = l_u[t] + Bt.T @ V_x
-                VA = V_xx @ At
-                Q_xx = l_xx[t] + At.T @ VA
-                Q_ux = l_ux[t] + Bt.T @ VA
-                Q_uu = l_uu[t] + Bt.T @ V_xx @ Bt
-                Q_uu_reg = Q_uu + self.regularization * np.eye(nu)
+                Ft = F[t]
+                Q_z = l_z[t] + Ft.T @ V_x
+                Q_zz = l_zz[t] + Ft.T @ (V_xx @ Ft)
+                Q_uu_reg = Q_zz[nx:, nx:] + regularization
                 try:
                     np.linalg.cholesky(Q_uu_reg)  # positive definite, or more regularisation
                 except np.linalg.LinAlgError:
                     ok = False
                     break
-                gains = -np.linalg.solve(Q_uu_reg, np.column_stack([Q_u, Q_ux]))
-                k[t], K[t] = gains[:, 0], gains[:, 1:]
-                V_x = Q_x + K[t].T @ Q_uu @ k[t] + K[t].T @ Q_u + Q_ux.T @ k[t]
-                V_xx = Q_xx + K[t].T @ Q_uu @ K[t] + K[t].T @ Q_ux + Q_ux.T @ K[t]
+                gains = np.linalg.solve(Q_uu_reg, np.column_stack([Q_z[nx:], Q_zz[nx:, :nx]]))
+                k[t], K[t] = -gains[:, 0], -gains[:, 1:]   # from Q_u and Q_ux
+                G[nx:], g[nx:] = K[t], k[t]
+                V_x = G.T @ (Q_z + Q_zz @ g)
+                V_xx = G.T @ (Q_zz @ G)
                 V_xx = 0.5 * (V_xx + V_xx.T)
-                if not (np.all(np.isfinite(V_x)) and np.all(np.isfinite(V_xx))):
-                    ok = False
-                    break
-            if ok:
+            # Non-finite values propagate to the first step's value function: one check.
+            if ok and np.all(np.isfinite(V_x)) and np.all(np.isfinite(V_xx)):
                 self.K = K
                 return k, K
             self.regularization = min(1e8, max(1e-6, self.regularization * 10.0))
@@ -322,21 +392,30 @@ class ILQR:
         # (entries of several hundred at eps 1e-6), and feeding their predicted deviations
         # back would saturate the torques.
         arm = self._arm_rows
+        K_arm_T = K[:, :, arm].transpose(0, 2, 1)                 # (T, arm, nu)
+        A_arm_T = A[:, arm][:, :, arm].transpose(0, 2, 1)         # (T, arm, arm)
+        B_arm_T = B[:, arm].transpose(0, 2, 1)                    # (T, nu, arm)
+        feedforward = alphas[None, :, None] * k[:, None, :]       # (T, n, nu)
         dx = np.zeros((n, arm.size))
         candidates = np.zeros((n, self.T, self.nu))
         for t in range(self.T):
-            du = alphas[:, None] * k[t] + dx @ K[t][:, arm].T
-            u = np.clip(self.U[t] + du, self.u_low, self.u_high)
+            u = np.clip(self.U[t] + (feedforward[t] + dx @ K_arm_T[t]), self.u_low, self.u_high)
             candidates[:, t] = u
-            dx = dx @ A[t][np.ix_(arm, arm)].T + (u - self.U[t]) @ B[t][arm].T
-        states, sensors = self._run_rollouts(x0, candidates)
+            dx = dx @ A_arm_T[t] + (u - self.U[t]) @ B_arm_T[t]
+        # Backtracking in rounds of one candidate per worker, the largest steps first: the
+        # best of the first round that improves is taken (most cycles need one round).
         best, best_cost = None, cost_before
-        for i in range(n):
-            X = np.vstack([x0[None], states[i]])
-            S = np.vstack([sensors[i], self._terminal_sensors(X[-1])[None]])
-            cost = self.cost.total(self._quantities(X, S, candidates[i]), target)
-            if np.isfinite(cost) and cost < best_cost:
-                best, best_cost = (i, X, S), cost
+        for first in range(0, n, self.threads):
+            batch = range(first, min(n, first + self.threads))
+            states, sensors = self._run_rollouts(x0, candidates[first:batch.stop])
+            for j, i in enumerate(batch):
+                X = np.vstack([x0[None], states[j]])
+                S = np.vstack([sensors[j], self._terminal_sensors(X[-1])[None]])
+                cost = self.cost.total(self._quantities(X, S, candidates[i]), target)
+                if np.isfinite(cost) and cost < best_cost:
+                    best, best_cost = (i, X, S), cost
+            if best is not None:
+                break
         if best is None:
             self.regularization = min(1e8, self.regularization * 10.0)
             return 0.0, cost_before
@@ -347,17 +426,22 @@ class ILQR:
         return float(alphas[i]), best_cost
 
 
-def _interpolate(knots: list[int], values: list[np.ndarray], length: int) -> np.ndarray:
-    """Linear interpolation of matrices given at knot steps, for steps 0..length-1."""
-    out = np.empty((length, *values[0].shape))
-    knots_arr = np.array(knots)
-    stacked = np.stack(values)
-    for t in range(length):
-        j = int(np.searchsorted(knots_arr, t, side="right")) - 1
-        j = min(max(j, 0), len(knots) - 1)
-        if knots[j] == t or j == len(knots) - 1:
-            out[t] = stacked[j]
-        else:
-            a = (t - knots[j]) / (knots[j + 1] - knots[j])
-            out[t] = (1 - a) * stacked[j] + a * stacked[j + 1]
-    return out
+class Interpolation:
+    """Linear interpolation of matrices given at knot steps, for steps 0..length-1, with the
+    knot indices and weights computed once (the knots are fixed for an optimiser)."""
+
+    def __init__(self, knots: list[int], length: int):
+        knots_arr = np.asarray(knots)
+        t = np.arange(length)
+        j = np.clip(np.searchsorted(knots_arr, t, side="right") - 1, 0, len(knots) - 1)
+        upper = np.minimum(j + 1, len(knots) - 1)
+        span = np.maximum(knots_arr[upper] - knots_arr[j], 1)
+        a = np.where((knots_arr[j] == t) | (j == len(knots) - 1), 0.0,
+                     (t - knots_arr[j]) / span)
+        self.lower, self.upper, self.weight = j, upper, a
+
+    def __call__(self, values: list[np.ndarray]) -> np.ndarray:
+        stacked = np.stack(values)
+        a = self.weight.reshape(-1, *([1] * (stacked.ndim - 1)))
+        return (1 - a) * stacked[self.lower] + a * stacked[self.upper]
+

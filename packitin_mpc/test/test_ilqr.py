@@ -29,8 +29,7 @@ def derivatives_along_a_motion(world, interval):
     optimizer = ILQR(world, load_weights(), derivative_interval=interval)
     optimizer.U[:] = reference.U
     optimizer.X[0] = x0
-    optimizer._rollout_nominal()
-    return optimizer._derivatives()
+    return optimizer._nominal_and_derivatives()
 
 
 def test_skipped_derivatives_agree_with_full_ones_on_a_smooth_segment(free_space_world):
@@ -119,3 +118,55 @@ def test_states_a_fraction_of_a_step_apart_add_up_to_whole_steps():
     assert clock.advance(5.1) == 17
     assert clock.advance(0.5) == 0, "a reset (time went back) counts nothing"
     assert clock.advance(0.5 + 3 * dt) == 3
+
+
+def test_the_nominal_rollout_is_mujocos_rollout_step_for_step(free_space_world):
+    """The optimiser rolls out step by step (so derivatives can start on the way): the states
+    and sensors must be exactly what mujoco.rollout gives."""
+    import mujoco
+    from mujoco import rollout
+
+    optimizer = ILQR(free_space_world, load_weights())
+    x0 = optimizer.full_state(free_space_world.data)
+    optimizer.iterate(x0, TaskTarget("PRE_PACK", PRE_PACK_TARGET))  # controls that move
+    controls = optimizer.U.copy()
+    optimizer.X[0] = x0
+    optimizer._nominal_and_derivatives()
+    model = free_space_world.model
+    with rollout.Rollout(nthread=0) as runner:
+        states, sensors = runner.rollout(model, [mujoco.MjData(model)], x0[None], controls[None],
+                                         initial_warmstart=np.zeros((1, model.nv)))
+    assert np.array_equal(optimizer.X[1:], states[0])
+    assert np.array_equal(optimizer.S[:-1], sensors[0])
+
+
+def test_derivatives_in_contact_do_not_depend_on_the_thread_count():
+    """Knots go to whichever worker is free first; the derivatives must not depend on which
+    one computed which (each knot's solver starts from the nominal rollout's warm start, not
+    from whatever that worker's data held), here with the carton pressing on the can."""
+    can = load_catalogue().get("tomato_can")
+    scene = upright_scene([(can, (0.52, -0.03))])
+    emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
+    mpc = PackingMPC(scene, MPCOptions())
+    mpc.set_goal(np.array([0.55, 0.0, 0.01 + 0.105 / 2]), ["tomato_can"])
+    loop = ClosedLoop(emulator, mpc)
+
+    class Touched(Exception):
+        pass
+
+    def stop_at_contact(plan, e):
+        if np.linalg.norm(e.external_force) > 2.0:
+            raise Touched
+
+    with pytest.raises(Touched):
+        loop.run(time_limit=20.0, on_cycle=stop_at_contact)
+    x0, controls = mpc.optimizer.X[0].copy(), mpc.optimizer.U.copy()
+    results = []
+    for threads in (1, 2, 3):
+        optimizer = ILQR(mpc.world, load_weights(), threads=threads)
+        optimizer.U[:], optimizer.X[0] = controls, x0
+        results.append(optimizer._nominal_and_derivatives())
+        optimizer.close()
+    for other in results[1:]:
+        for name, a, b in zip("ABCD", results[0], other, strict=True):
+            assert np.array_equal(a, b), (name, np.abs(a - b).max())

@@ -3,9 +3,9 @@ std_msgs/Header header
 uint64 cycle
 uint8 stage                 # TaskStatus.STAGE_*
 float64 iteration_time      # s, whole optimiser iteration
-float64 derivative_time     # s, finite-difference dynamics derivatives
+float64 derivative_time     # s, nominal rollout and finite-difference derivatives (overlapped)
 float64 backward_pass_time  # s
-float64 rollout_time        # s, forward rollouts and line search
+float64 rollout_time        # s, line search (candidate rollouts)
 float64 cost                # total cost of the accepted trajectory
 float64 cost_reduction      # previous cost minus accepted cost
 float64 step_size           # accepted line-search step

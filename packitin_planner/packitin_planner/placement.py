@@ -38,8 +38,9 @@ Choices the paper leaves open, made here:
   that height. The raw settled pose is in the result too. The random strategy returns its
   sampled pose as it is (it is simulated only so that its cost is known).
 - No warm-start leaks between samples: every rollout starts from an explicit zero
-  qacc_warmstart (pitfall 2 of the feasibility notes; mujoco.rollout also zeroes it when none is
-  given, but that is not promised). Thread count is fixed per planner (pitfall 4); with it,
+  qacc_warmstart (a warm start left over from another sample moves results by centimetres;
+  mujoco.rollout also zeroes it when none is given, but that is not promised). Thread count is
+  fixed per planner (MuJoCo does not promise results across thread counts); with it,
   each sample's rollout is independent of the others and of which thread ran it.
 - Physics: build_scene_spec's contact model (elliptic cones, impratio 10, condim 4; the world
   model of the emulator and the nominal models are built the same way), no ground plane, sparse

@@ -18,6 +18,9 @@ planner:
     refine_spread_xy: 0.01        # m
     refine_spread_yaw: 0.15       # rad
     object_padding: 0.004         # m, read-only
+    # Beyond the paper: the pump housing (4 cm radius) goes below the walls' top when the carton
+    # is at the floor; its disc, with 4 mm of room, must fit inside the walls too (0 = ignore).
+    tool_radius: 0.044            # m
     threads: 2                    # rollout threads, pinned (results reproducible per count)
     timestep: 0.006               # s, the planner's physics step (the MPC's)
     state_source: estimator       # estimator (/estimator/objects) | ground_truth (/ground_truth/objects)

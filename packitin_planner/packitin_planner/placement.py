@@ -21,7 +21,8 @@ Choices the paper leaves open, made here:
 - The given poses are first settled in the planner's model for presettle_steps (objects at
   rest afterwards): J then measures what a sample disturbs, not the model relaxing an estimate.
 - Samples: the object upright (its z along the container's z), yaw uniform, x and y uniform over
-  the positions where its footprint (yaw-aware bounding box) stays within the inner walls,
+  the positions where its footprint (yaw-aware bounding box) stays within the inner walls, and
+  so does the pump housing's disc if the tool reaches below the walls' top (tool_radius),
   centre at floor + height / 2. All other objects start at rest.
 - K counts pairs of bodies (object-object, object-container) whose deepest contact still
   penetrates more than `penetration_threshold` after the M steps. It is measured by contact
@@ -67,6 +68,7 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
+from packitin_sim import panda
 from packitin_sim.catalogue import ObjectSpec, add_object
 from packitin_sim.scene import PlacedObject, Scene, build_scene_spec
 
@@ -119,6 +121,13 @@ class PlannerSettings:
     # millimetre: a pose that fits with no room to spare is approached a centimetre off and
     # lands on a neighbour's edge; padded, such a pose costs what pushing that neighbour costs.
     object_padding: float = 0.004
+    # Beyond the paper: the pump housing above the object (PUMP_NOZZLE_LENGTH above its top)
+    # goes below the walls' top when the object is shorter than the walls minus the nozzle;
+    # its disc, this radius (the housing's 4 cm and 4 mm of room), must then fit inside the
+    # walls too. Without it the housing can land on the rim with the carton 2 cm above the
+    # floor (the disc crossed a wall, by up to 4.6 mm, at 11 of the poses planned for 16
+    # generated scenes). 0 = ignore the tool.
+    tool_radius: float = panda.PUMP_HOUSING_RADIUS + 0.004
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.
@@ -142,7 +151,7 @@ class PlannerSettings:
         if isinstance(self.refine_elites, bool) or not isinstance(
                 self.refine_elites, (int, np.integer)) or self.refine_elites < 1:
             problems.append(f"refine_elites must be an integer >= 1, got {self.refine_elites!r}")
-        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding"):
+        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding", "tool_radius"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 problems.append(f"{name} must be finite and >= 0, got {value!r}")
@@ -347,10 +356,14 @@ class PlacementPlanner:
         return self._poses_at(local, yaws)
 
     def _room(self, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """How far the centre may go from the floor's centre along x and y at each yaw. A yaw
+        """How far the centre may go from the floor's centre along x and y at each yaw: the
+        footprint, and the tool's disc where it goes below the walls' top, stay inside. A yaw
         at which the footprint is wider than the floor is kept at the centre line: it collides
         with the walls and its cost says so."""
         reach_x, reach_y = self._reach(yaws)
+        if self.object_spec.height + panda.PUMP_NOZZLE_LENGTH < self.container.wall_height:
+            reach_x = np.maximum(reach_x, self.settings.tool_radius)  # the tool goes in too
+            reach_y = np.maximum(reach_y, self.settings.tool_radius)
         return (np.maximum(0.0, 0.5 * self.container.width - reach_x),
                 np.maximum(0.0, 0.5 * self.container.length - reach_y))
 

@@ -48,7 +48,8 @@ STRATEGY_NAMES = {PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED: STRATEGY_PHYS
 DEFAULT_FRAME = "world"
 # Parameters that change the planner's costs or sample counts: settable while running.
 _COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
-                    "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw")
+                    "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw",
+                    "tool_radius")
 
 
 class PlannerNode(Node):
@@ -89,6 +90,9 @@ class PlannerNode(Node):
             object_padding=p("object_padding", defaults.object_padding, "m the object to pack "
                              "is grown by sideways in the planner's model (room for the MPC's "
                              "placement error)", read_only=True, low=0.0, high=0.05),
+            tool_radius=p("tool_radius", defaults.tool_radius, "m: where the pump housing goes "
+                          "below the walls' top, its disc of this radius must fit inside them "
+                          "too (0 = ignore the tool, the paper's planner)", low=0.0, high=0.2),
             threads=p("threads", defaults.threads, "rollout threads (pinned: results are "
                       "reproducible for a given count); 0 = the service thread", read_only=True,
                       low=0, high=256),
@@ -152,7 +156,8 @@ class PlannerNode(Node):
             refine_elites=int(values["refine_elites"]),
             refine_spread_xy=float(values["refine_spread_xy"]),
             refine_spread_yaw=float(values["refine_spread_yaw"]),
-            object_padding=float(values["object_padding"]))
+            object_padding=float(values["object_padding"]),
+            tool_radius=float(values["tool_radius"]))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         values = dict(self.params)

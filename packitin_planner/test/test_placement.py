@@ -256,6 +256,7 @@ def test_poses_of_other_objects_in_the_state_are_ignored(full_planner):
     (dict(refine_fraction=1.0), "refine_fraction must be in"),
     (dict(refine_elites=0), "refine_elites must be an integer"),
     (dict(object_padding=-0.001), "object_padding must be finite and >= 0"),
+    (dict(tool_radius=float("nan")), "tool_radius must be finite and >= 0"),
 ])
 def test_bad_settings_fail_at_construction(settings, expected):
     with pytest.raises(ValueError, match=expected):
@@ -307,3 +308,25 @@ def test_padding_makes_a_snug_gap_cost_more_than_a_roomy_one(gap_planner):
         unpadded = plain.evaluate(None, np.array([snug, roomy]), quats).costs
     assert padded[0] > padded[1] + 0.001
     assert unpadded.max() < 0.001
+
+
+def test_the_pump_housing_stays_inside_the_walls_too(full_planner):
+    """The carton plus the nozzle is shorter than the walls, so the pump housing goes below
+    their top at the floor: every sample, uniform or refined around a pose in a corner, keeps
+    the housing's disc (tool_radius) inside; without the tool, samples come closer."""
+    def room(positions):
+        local = container_frame(positions)
+        return np.minimum(0.5 * CONTAINER.width - np.abs(local[:, 0]),
+                          0.5 * CONTAINER.length - np.abs(local[:, 1]))
+
+    tool = full_planner.settings.tool_radius
+    assert tool > CATALOGUE.object_to_pack.half_extents[0]  # the premise: wider than the carton
+    uniform, _, _ = full_planner.sample_poses(2000, np.random.default_rng(0))
+    corner = CONTAINER.container_to_world(np.array([0.11, -0.13, 0.05]))
+    near, _, _ = full_planner.sample_poses_near(corner[None], np.zeros(1), 200,
+                                                np.random.default_rng(0))
+    assert room(uniform).min() >= tool - 1e-9
+    assert room(near).min() >= tool - 1e-9
+    with PlacementPlanner(full_planner.scene, PlannerSettings(tool_radius=0.0)) as plain:
+        free, _, _ = plain.sample_poses(2000, np.random.default_rng(0))
+    assert room(free).min() < CATALOGUE.object_to_pack.half_extents[0] + 0.002

@@ -29,7 +29,13 @@ def load_profiles(path: Path = PROFILES_FILE) -> dict:
     return yaml.safe_load(Path(path).read_text())
 
 
-LOCKSTEP_LEAD = 0.04  # s, hardware.yaml's lockstep_lead
+HARDWARE_YAML = Path(__file__).resolve().parent.parent / "packitin_sim" / "config" / "hardware.yaml"
+
+
+def default_lockstep_lead(path: Path = HARDWARE_YAML) -> float:
+    """The hardware node's lockstep_lead as its YAML gives it (s)."""
+    return float(yaml.safe_load(Path(path).read_text())["hardware"]["ros__parameters"]
+                 ["lockstep_lead"])
 
 
 def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | None = None,
@@ -50,7 +56,7 @@ def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | Non
         # One plan per lockstep_lead of sim time, from the state the hardware waits at: the
         # MPC as if it replanned at 25 Hz in real time (planning from every newer state, it
         # replanned ~48 times per sim second, a third of them from the same state).
-        lead = float(overrides["hardware"].get("lockstep_lead", LOCKSTEP_LEAD))
+        lead = float(overrides["hardware"].get("lockstep_lead", default_lockstep_lead()))
         overrides.setdefault("mpc", {}).setdefault("min_state_advance", lead - 0.0025)
     return overrides
 

@@ -34,8 +34,8 @@ Choices the paper leaves open, made here:
   pair must not count as eight.
 - G: the placed objects with a contact of negative distance to the object to pack at the
   sampled pose (mj_fwdPosition on the pre-settled state), as in Algorithm 1 line 11.
-- The pose returned is the best sample's settled x, y and yaw, upright, at floor + height / 2
-  (the sampled height): the MPC is asked for an upright object on the floor, and G was found at
+- The pose returned is the best sample's settled x, y (kept within the samples' room) and yaw,
+  upright, at floor + height / 2 (the sampled height): the MPC is asked for an upright object on the floor, and G was found at
   that height. The raw settled pose is in the result too. The random strategy returns its
   sampled pose as it is (it is simulated only so that its cost is known).
 - No warm-start leaks between samples: every rollout starts from an explicit zero
@@ -590,10 +590,15 @@ class PlacementPlanner:
                                    placed_objects=placed)
 
     def _upright_on_floor(self, pos: np.ndarray, quat: np.ndarray):
-        """The pose at (x, y) of pos, upright with the yaw of quat, centre at the sampled height."""
+        """The pose at (x, y) of pos, upright with the yaw of quat, centre at the sampled height,
+        moved back into the samples' room: settling can push the object closer to a wall
+        than the tool can follow it (seen: 8 mm inside tool_radius)."""
         container = self.container
         local = container.world_to_container(pos)
         yaw = self._container_yaw(quat)
+        room_x, room_y = self._room(np.array([yaw]))
+        local[0] = np.clip(local[0], -room_x[0], room_x[0])
+        local[1] = np.clip(local[1], -room_y[0], room_y[0])
         local[2] = 0.5 * self.object_spec.height
         return (container.container_to_world(local),
                 _compose_yaw(np.asarray(container.quat, dtype=float), np.array([yaw]))[0])

@@ -119,7 +119,12 @@ def test_the_pose_returned_is_the_settled_one_made_upright(full_planner, full_pl
     yaw, tilt = yaw_and_tilt(full_plan.pack_quat)
     assert tilt < 1e-6
     assert math.cos(yaw - settled_yaw) == pytest.approx(1.0, abs=1e-9)
-    np.testing.assert_allclose(full_plan.pack_pos[:2], full_plan.settled_pos[:2], atol=1e-12)
+    # x and y are the settled ones, kept within the room the samples had (walls and tool)
+    room_x, room_y = full_planner._room(np.array([full_planner._container_yaw(
+        full_plan.settled_quat)]))
+    settled = container_frame(full_plan.settled_pos)
+    expected = np.clip(settled[:2], [-room_x[0], -room_y[0]], [room_x[0], room_y[0]])
+    np.testing.assert_allclose(container_frame(full_plan.pack_pos)[:2], expected, atol=1e-9)
     assert container_frame(full_plan.pack_pos)[2] == pytest.approx(
         0.5 * full_planner.object_spec.height, abs=1e-9)
 
@@ -327,6 +332,8 @@ def test_the_pump_housing_stays_inside_the_walls_too(full_planner):
                                                 np.random.default_rng(0))
     assert room(uniform).min() >= tool - 1e-9
     assert room(near).min() >= tool - 1e-9
+    # the answer too, though settling may push the chosen sample towards a wall
+    assert room(full_planner.plan(seed=1, num_samples=60).pack_pos[None]).min() >= tool - 1e-9
     with PlacementPlanner(full_planner.scene, PlannerSettings(tool_radius=0.0)) as plain:
         free, _, _ = plain.sample_poses(2000, np.random.default_rng(0))
     assert room(free).min() < CATALOGUE.object_to_pack.half_extents[0] + 0.002

@@ -34,10 +34,11 @@ Choices the paper leaves open, made here:
   pair must not count as eight.
 - G: the placed objects with a contact of negative distance to the object to pack at the
   sampled pose (mj_fwdPosition on the pre-settled state), as in Algorithm 1 line 11.
-- The pose returned is the best sample's settled x, y (kept within the samples' room) and yaw,
-  upright, at floor + height / 2 (the sampled height): the MPC is asked for an upright object on the floor, and G was found at
-  that height. The raw settled pose is in the result too. The random strategy returns its
-  sampled pose as it is (it is simulated only so that its cost is known).
+- The pose returned is the best sample's settled x, y (kept within the samples' room) and
+  yaw, upright, at floor + height / 2 (the sampled height): the MPC is asked for an upright
+  object on the floor, and G was found at that height. The raw settled pose is in the result
+  too. The random strategy returns its sampled pose as it is (it is simulated only so that its
+  cost is known).
 - No warm-start leaks between samples: every rollout starts from an explicit zero
   qacc_warmstart (a warm start left over from another sample moves results by centimetres;
   mujoco.rollout also zeroes it when none is given, but that is not promised). Thread count is

@@ -11,6 +11,7 @@ import math
 import os
 import shutil
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -254,7 +255,10 @@ def fault_graph_fixture(request, tmp_path_factory, overrides: dict | None = None
     finally:
         logs = fault_graph.close()
         if request.session.testsfailed > failed_before:
-            print(logs[-40000:])
+            # Past pytest's capture: a module fixture's teardown output is shown only when the
+            # module's last test fails, and the failure may have been an earlier one.
+            sys.__stderr__.write(f"\n---- node logs of {request.module.__name__} (a test "
+                                 f"failed) ----\n{logs[-30000:]}\n---- end of node logs ----\n")
 
 
 def make_pack_pose(x: float, y: float, z: float) -> PoseStamped:

@@ -105,7 +105,7 @@ class TrialRunner:
         from std_srvs.srv import SetBool
 
         from packitin_msgs.action import PackObject
-        from packitin_msgs.msg import ObjectStateArray, SceneDescription
+        from packitin_msgs.msg import ObjectStateArray, SceneDescription, TaskStatus
         from packitin_msgs.srv import PlanPlacement, ResetScene, StepSimulation
 
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -120,6 +120,8 @@ class TrialRunner:
         n.create_subscription(SceneDescription, "/scene", self._on_scene, latched)
         n.create_subscription(ObjectStateArray, "/ground_truth/objects", self._on_truth, 10)
         n.create_subscription(ObjectStateArray, "/estimator/objects", self._on_estimate, 10)
+        self._rejections: list[str] = []  # "goal rejected: ..." statuses of the MPC, in order
+        n.create_subscription(TaskStatus, "/mpc/status", self._on_status, 10)
         self.planner = n.create_client(PlanPlacement, "/plan_placement")
         self.reset_client = n.create_client(ResetScene, "/hardware/reset")
         self.lockstep = lockstep
@@ -159,6 +161,22 @@ class TrialRunner:
             if self._metrics is not None:
                 stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
                 self._metrics.add_truth(stamp, self._poses(msg))
+
+    def _on_status(self, msg) -> None:
+        if msg.message.startswith("goal rejected:"):
+            with self._lock:
+                self._rejections.append(msg.message)
+
+    def _rejection(self, sent_at: int, timeout: float = 2.0) -> str:
+        """The MPC's reason (on /mpc/status) for the goal it rejected after `sent_at`
+        rejections had been heard."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if len(self._rejections) > sent_at:
+                    return self._rejections[sent_at]
+            time.sleep(0.02)
+        return "no reason on /mpc/status"
 
     def _on_estimate(self, msg) -> None:
         with self._lock:
@@ -239,14 +257,25 @@ class TrialRunner:
             if not response.success:
                 raise TrialError(f"{client.srv_name} refused: {response.message}")
 
+    # s: how long a node may take to take in a new /scene before a refusal counts
+    SCENE_CATCH_UP = 20.0
+
     def plan(self, method: str, seed: int, timeout: float = 120.0):
+        """The planner's answer in the current scene (asked again while the planner has not
+        taken in the new /scene yet)."""
         from packitin_msgs.srv import PlanPlacement
 
-        request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed))
-        response = self._call(self.planner, request, timeout)
-        if not response.success:
-            raise TrialError(f"/plan_placement refused: {response.message}")
-        return response
+        request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed),
+                                        scene_id=self.scene.scene_id if self.scene else "")
+        deadline = time.monotonic() + self.SCENE_CATCH_UP
+        while True:
+            response = self._call(self.planner, request, timeout)
+            if response.success:
+                return response
+            if "newer /scene may be on its way" not in response.message \
+                    or time.monotonic() > deadline:
+                raise TrialError(f"/plan_placement refused: {response.message}")
+            time.sleep(0.1)
 
     def pack(self, plan, time_limit: float = 20.0, timeout: float = 600.0, feedback=None):
         """Run the /pack_object goal for a plan; (result, metrics summary, wall seconds)."""
@@ -254,21 +283,32 @@ class TrialRunner:
 
         if not self.action.wait_for_server(timeout_sec=timeout):
             raise TrialError("no /pack_object action server")
+        scene = self.scene
+        # For this scene only: the MPC refuses it while its model is still of the previous one
+        # (it builds the new model when /scene reaches it), and then it is sent again.
         goal = PackObject.Goal(pack_pose=plan.pack_pose,
                                collision_objects=list(plan.collision_objects),
-                               time_limit=float(time_limit))
-        scene = self.scene
+                               time_limit=float(time_limit), scene_id=scene.scene_id)
         with self._lock:
             self._metrics = FailureMetrics(held=scene.object_to_pack.name,
                                            objects=[o.name for o in scene.objects])
         started = time.monotonic()
         try:
-            sent = self.action.send_goal_async(
-                goal, feedback_callback=(lambda m: feedback(m.feedback)) if feedback else None)
-            self._wait(sent.done, 30.0, "answer to the /pack_object goal")
-            handle = sent.result()
-            if not handle.accepted:
-                raise TrialError("the /pack_object goal was rejected (see /mpc/status)")
+            deadline = time.monotonic() + self.SCENE_CATCH_UP
+            while True:
+                with self._lock:
+                    rejections = len(self._rejections)
+                sent = self.action.send_goal_async(
+                    goal,
+                    feedback_callback=(lambda m: feedback(m.feedback)) if feedback else None)
+                self._wait(sent.done, 30.0, "answer to the /pack_object goal")
+                handle = sent.result()
+                if handle.accepted:
+                    break
+                why = self._rejection(sent_at=rejections)
+                if "newer /scene may be on its way" not in why or time.monotonic() > deadline:
+                    raise TrialError(f"the /pack_object goal was rejected: {why}")
+                time.sleep(0.1)
             result_future = handle.get_result_async()
             deadline = time.monotonic() + timeout
             while not result_future.done():

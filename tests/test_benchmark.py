@@ -68,8 +68,10 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
 
 
 @pytest.mark.xfail(strict=False, reason="once on a clean clone one Uninformed Pose trial ended "
-                   "ABORTED in one of the two runs and on its time limit in the other: a "
-                   "source of non-determinism in lockstep trials not found yet")
+                   "ABORTED in one of the two runs and on its time limit in the other. One "
+                   "candidate cause is gone (a goal reaching the MPC before the new /scene, "
+                   "which aborts it: goals now carry the scene id and are refused and sent "
+                   "again); the MPC's object states are still whichever estimate came last")
 def test_the_same_seed_gives_the_same_trials(two_runs):
     (a, _), (b, _) = two_runs
     first = json.loads((a / "results.json").read_text())["trials"]

@@ -93,10 +93,11 @@ class Client:
     def holds(self) -> list[JointTrajectory]:
         return [t for t in self.trajectories if len(t.points) == 1]
 
-    def send(self, position=PACK, time_limit: float = 0.0):
+    def send(self, position=PACK, time_limit: float = 0.0, scene_id: str = ""):
         """Send a goal; returns its goal handle (accepted or not)."""
         assert self.action.wait_for_server(timeout_sec=20.0), "no /pack_object server"
-        goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit))
+        goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit),
+                               scene_id=scene_id)
         goal.pack_pose.header.frame_id = "world"
         p = goal.pack_pose.pose.position
         p.x, p.y, p.z = (float(v) for v in position)
@@ -153,8 +154,12 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
     graph.wait_for(lambda: client.last_status_says("outside the container"), 10.0,
                    "the rejection on /mpc/status")
     assert not client.trajectories
+    # A goal planned in another scene (the model's /scene is "one_can").
+    assert not client.send(scene_id="scene_000003").accepted
+    graph.wait_for(lambda: client.last_status_says("the model is of 'one_can'"), 10.0,
+                   "the rejection on /mpc/status")
 
-    handle = client.send()
+    handle = client.send(scene_id="one_can")
     assert handle.accepted
     started = time.monotonic()
     response = client.result(handle, timeout=90.0)
@@ -174,8 +179,9 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
 
     graph.wait_for(lambda: client.statuses[-1].outcome == TaskStatus.OUTCOME_SUCCESS, 5.0,
                    "the final status")
-    assert client.statuses[0].stage == TaskStatus.STAGE_IDLE  # the rejection, before any goal
-    stages = [s.stage for s in client.statuses[1:] if s.outcome == TaskStatus.OUTCOME_RUNNING]
+    # The two rejections, before any goal.
+    assert [s.stage for s in client.statuses[:2]] == [TaskStatus.STAGE_IDLE] * 2
+    stages = [s.stage for s in client.statuses[2:] if s.outcome == TaskStatus.OUTCOME_RUNNING]
     assert stages[0] == TaskStatus.STAGE_PRE_PACK
     assert TaskStatus.STAGE_INSERT in stages and sorted(stages) == stages  # never back
     final = client.statuses[-1]

@@ -199,6 +199,10 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
         client.client.call_async(Request(num_samples=-1))
     refused("unknown strategy 7", strategy=7)
     served()
+    # A request for another scene than the latest /scene (one still on its way, say).
+    refused(f"but the latest /scene is {SCENE.scene_id!r}: a newer /scene may be on its way",
+            scene_id="scene_999999")
+    assert served(scene_id=SCENE.scene_id).scene_id == SCENE.scene_id
 
     # A broken state: NaN in a pose, an object missing.
     client.state = state_message(version=2, nan_in="tea_box")

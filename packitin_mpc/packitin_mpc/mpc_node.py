@@ -455,6 +455,10 @@ class MpcNode(Node):
         mpc = self.mpc
         if mpc is None:
             return self._reject("no scene yet (waiting for /scene)")
+        if goal.scene_id and goal.scene_id != mpc.world.scene.scene_id:
+            return self._reject(f"the goal is for scene {goal.scene_id!r}, the model is of "
+                                f"{mpc.world.scene.scene_id!r}: a newer /scene may be on its "
+                                f"way, send it again")
         if self._joints.get() is None:
             return self._reject("no joint state yet on /joint_states")
         if self.informed and self._objects.get() is None:

@@ -221,6 +221,7 @@ class PlannerNode(Node):
         response.cost = float(result.cost)
         response.samples_evaluated = result.samples_evaluated
         response.planning_time = time.perf_counter() - start
+        response.scene_id = planner.scene.scene_id
         response.message = _summary(result)
         self.get_logger().info(f"{response.message} in {response.planning_time * 1e3:.0f} ms")
         if self.params["markers"]:
@@ -252,6 +253,10 @@ class PlannerNode(Node):
             raise PlanningInputError(
                 f"no object states received on {self.state_topic} yet: start its publisher, "
                 f"or run this node with state_source:={other} ({STATE_TOPICS[other]})")
+        if request.scene_id and request.scene_id != scene.scene_id:
+            raise PlanningInputError(
+                f"asked to plan in scene {request.scene_id!r}, but the latest /scene is "
+                f"{scene.scene_id!r}: a newer /scene may be on its way, ask again")
         planner = self._planner_for(scene, request.object_name or scene.object_to_pack)
         planner.settings = settings
         result = planner.plan(

@@ -262,7 +262,8 @@ class TrialRunner:
 
     def plan(self, method: str, seed: int, timeout: float = 120.0):
         """The planner's answer in the current scene (asked again while the planner has not
-        taken in the new /scene yet)."""
+        taken in the new /scene, or any, yet: under load, discovery of the hardware's latched
+        /scene took seconds)."""
         from packitin_msgs.srv import PlanPlacement
 
         request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed),
@@ -272,8 +273,9 @@ class TrialRunner:
             response = self._call(self.planner, request, timeout)
             if response.success:
                 return response
-            if "newer /scene may be on its way" not in response.message \
-                    or time.monotonic() > deadline:
+            catching_up = any(text in response.message for text in (
+                "newer /scene may be on its way", "no scene received on /scene yet"))
+            if not catching_up or time.monotonic() > deadline:
                 raise TrialError(f"/plan_placement refused: {response.message}")
             time.sleep(0.1)
 

@@ -25,6 +25,12 @@ def random_domain_id() -> int:
     return random.SystemRandom().randint(*DOMAIN_ID_RANGE)
 
 
+def distinct_domain_ids(count: int) -> list[int]:
+    """`count` different random domain ids (graphs that run side by side must not share one)."""
+    low, high = DOMAIN_ID_RANGE
+    return random.SystemRandom().sample(range(low, high + 1), count)
+
+
 def isolated_ros_env(base: dict | None = None, domain_id: int | None = None) -> dict:
     """A copy of base (default os.environ) with localhost-only discovery and a domain id."""
     env = dict(os.environ if base is None else base)

@@ -107,9 +107,9 @@ def plan_trials(scenes, methods) -> list[Trial]:
 class Worker:
     """One graph (per method) in its own ROS domain, running its share of the trials."""
 
-    def __init__(self, number: int, args, profiles: dict, on_done):
+    def __init__(self, number: int, args, profiles: dict, on_done, domain: int):
         self.number, self.args, self.profiles, self.on_done = number, args, profiles, on_done
-        self.domain = ros_isolation.random_domain_id()
+        self.domain = domain
         self.error: Exception | None = None
         self.stop = threading.Event()
 
@@ -356,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
             done = [r for r in results if r["outcome"] == "success"]
             bar.set_postfix_str(f"{len(done)} packed")
 
-    workers = [Worker(k, args, profiles, on_done) for k in range(args.workers)]
+    domains = ros_isolation.distinct_domain_ids(args.workers)
+    workers = [Worker(k, args, profiles, on_done, domains[k]) for k in range(args.workers)]
     threads = [threading.Thread(target=w.run, args=(trials[k::args.workers],), daemon=True)
                for k, w in enumerate(workers)]
     signal.signal(signal.SIGINT, lambda *_: [w.stop.set() for w in workers])

@@ -219,7 +219,7 @@ def results_markdown(summary: dict, config: dict) -> str:
     lines = [f"# Benchmark: profile `{config['profile']}`, {config['scenes']} scenes from seed "
              f"{config['seed']} (free space {config.get('free_space', 'reduced')}), "
              f"{config['mode']} mode", "",
-             f"Command: `{config['command']}`", "",
+             f"Command: `{config['command']}`, at commit {config.get('commit', 'unknown')}", "",
              "| Method | Success | Force Failure | Object Detached | Exec Time (s) | Dist (cm) "
              "| Force (N) |", "|---|---|---|---|---|---|---|"]
     for method, s in summary.items():
@@ -322,6 +322,22 @@ def parse_args(argv):
     return args, profiles
 
 
+def source_version() -> str:
+    """The commit the code ran at ("+changes" when the tree differed from it), or "unknown"."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=repo, text=True,
+                                capture_output=True, check=True, timeout=10).stdout.strip()
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                 cwd=repo, text=True, capture_output=True, check=True,
+                                 timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("+changes" if changed else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args, profiles = parse_args(argv)
@@ -333,6 +349,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
+    version = source_version()  # at the start: what the trials ran
     try:
         scenes = make_scenes(args.seed, args.scenes, args.out / f"scenes_{args.free_space}",
                              free_space=args.free_space)
@@ -379,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
               "methods": args.methods, "profile": args.profile, "workers": args.workers,
               "free_space": args.free_space, "mode": args.mode, "time_limit": args.time_limit,
               "overrides": args.extra,
-              "command": command, "wall_time": time.monotonic() - started}
+              "command": command, "commit": version, "wall_time": time.monotonic() - started}
     summary = summarise(results, args.methods)
     (args.out / "results.json").write_text(json.dumps(
         {"config": config, "methods": summary, "trials": results}, indent=2) + "\n")

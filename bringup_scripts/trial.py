@@ -21,6 +21,18 @@ PROFILES_FILE = Path(__file__).resolve().parent / "config" / "profiles.yaml"
 METHODS = ("packitin", "uninformed_physics", "uninformed_pose")
 
 
+# Refusals of a node that has not taken in the new /scene, or not yet heard a topic (a graph
+# just started: under load, discovery took seconds, and the first trials of a benchmark graph
+# were refused for want of /scene or of object states): the request is sent again.
+CATCHING_UP = ("newer /scene may be on its way", "no scene received on /scene yet",
+               "no object states received on", "no scene yet", "no joint state yet",
+               "no object states yet")
+
+
+def is_catching_up(message: str) -> bool:
+    return any(text in message for text in CATCHING_UP)
+
+
 class TrialError(RuntimeError):
     """The graph did not do its part (no answer, a refused plan or goal): one readable line."""
 
@@ -261,9 +273,7 @@ class TrialRunner:
     SCENE_CATCH_UP = 20.0
 
     def plan(self, method: str, seed: int, timeout: float = 120.0):
-        """The planner's answer in the current scene (asked again while the planner has not
-        taken in the new /scene, or any, yet: under load, discovery of the hardware's latched
-        /scene took seconds)."""
+        """The planner's answer in the current scene (asked again while it is catching up)."""
         from packitin_msgs.srv import PlanPlacement
 
         request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed),
@@ -273,9 +283,7 @@ class TrialRunner:
             response = self._call(self.planner, request, timeout)
             if response.success:
                 return response
-            catching_up = any(text in response.message for text in (
-                "newer /scene may be on its way", "no scene received on /scene yet"))
-            if not catching_up or time.monotonic() > deadline:
+            if not is_catching_up(response.message) or time.monotonic() > deadline:
                 raise TrialError(f"/plan_placement refused: {response.message}")
             time.sleep(0.1)
 
@@ -287,7 +295,8 @@ class TrialRunner:
             raise TrialError("no /pack_object action server")
         scene = self.scene
         # For this scene only: the MPC refuses it while its model is still of the previous one
-        # (it builds the new model when /scene reaches it), and then it is sent again.
+        # (it builds the new model when /scene reaches it), and it is sent again while the MPC
+        # is catching up (CATCHING_UP).
         goal = PackObject.Goal(pack_pose=plan.pack_pose,
                                collision_objects=list(plan.collision_objects),
                                time_limit=float(time_limit), scene_id=scene.scene_id)
@@ -308,7 +317,7 @@ class TrialRunner:
                 if handle.accepted:
                     break
                 why = self._rejection(sent_at=rejections)
-                if "newer /scene may be on its way" not in why or time.monotonic() > deadline:
+                if not is_catching_up(why) or time.monotonic() > deadline:
                     raise TrialError(f"the /pack_object goal was rejected: {why}")
                 time.sleep(0.1)
             result_future = handle.get_result_async()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trial
 from action_msgs.msg import GoalStatus
 from geometry_msgs.msg import PoseStamped
 from rclpy.action import ActionClient
@@ -153,11 +154,13 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
     assert not outside.accepted
     graph.wait_for(lambda: client.last_status_says("outside the container"), 10.0,
                    "the rejection on /mpc/status")
+    assert not trial.is_catching_up(client.statuses[-1].message)  # not sent again
     assert not client.trajectories
     # A goal planned in another scene (the model's /scene is "one_can").
     assert not client.send(scene_id="scene_000003").accepted
     graph.wait_for(lambda: client.last_status_says("the model is of 'one_can'"), 10.0,
                    "the rejection on /mpc/status")
+    assert trial.is_catching_up(client.statuses[-1].message)
 
     handle = client.send(scene_id="one_can")
     assert handle.accepted
@@ -246,10 +249,12 @@ def test_without_a_scene_or_state_goals_are_rejected_and_nothing_is_published(
     client = Client(graph)
     assert not client.send().accepted
     graph.wait_for(lambda: client.last_status_says("no scene yet"), 10.0, "the reason")
+    assert trial.is_catching_up(client.statuses[-1].message)  # the trial runner sends again
     client.scene_pub.publish(scene_description(SCENE))
     graph.wait_for(lambda: mpc.mpc is not None, 10.0, "the model from /scene")
     assert not client.send().accepted
     graph.wait_for(lambda: client.last_status_says("no joint state"), 10.0, "the reason")
+    assert trial.is_catching_up(client.statuses[-1].message)
     time.sleep(0.3)
     assert not client.trajectories and mpc.trajectories_published == 0
 

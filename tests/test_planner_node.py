@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trial
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import Marker, MarkerArray
@@ -158,10 +159,12 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
     planner = start_planner(in_process_graph, max_samples=40)
     client = Client(in_process_graph)
 
-    def refused(expected: str, **fields) -> None:
+    def refused(expected: str, catching_up: bool = False, **fields) -> None:
         response = client.call(**fields)
         assert not response.success, f"expected a refusal mentioning {expected!r}"
         assert expected in response.message, response.message
+        # The trial runner asks again exactly when the planner is catching up.
+        assert trial.is_catching_up(response.message) == catching_up, response.message
 
     def served(**fields) -> PlanPlacement.Response:
         response = client.call(num_samples=10, **fields)
@@ -169,11 +172,11 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
         return response
 
     # Nothing received yet.
-    refused("no scene received on /scene yet")
+    refused("no scene received on /scene yet", catching_up=True)
     client.publish_scene()
     wait_until_planner_has(in_process_graph, planner)
-    refused("no object states received on /estimator/objects yet")
-    refused("state_source:=ground_truth")
+    refused("no object states received on /estimator/objects yet", catching_up=True)
+    refused("state_source:=ground_truth", catching_up=True)
 
     client.state = state_message(version=1)
     wait_until_planner_has(in_process_graph, planner, version=1)
@@ -201,7 +204,7 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
     served()
     # A request for another scene than the latest /scene (one still on its way, say).
     refused(f"but the latest /scene is {SCENE.scene_id!r}: a newer /scene may be on its way",
-            scene_id="scene_999999")
+            catching_up=True, scene_id="scene_999999")
     assert served(scene_id=SCENE.scene_id).scene_id == SCENE.scene_id
 
     # A broken state: NaN in a pose, an object missing.

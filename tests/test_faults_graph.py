@@ -316,11 +316,28 @@ def _read_back(bag: Path) -> Counter:
     return counts
 
 
+def _wait_until_flushed(bag: Path, topics, timeout: float = 30.0) -> None:
+    """Until the bag's file holds a flushed message of every topic (a fixed 2 s was too short
+    for discovery and the first chunk on a busy machine)."""
+    deadline = time.monotonic() + timeout
+    seen: set[str] = set()
+    while time.monotonic() < deadline:
+        for path in bag.glob("*.mcap"):
+            _, channels, messages = recorder.scan_mcap(path)
+            seen = {channels[m.channel_id].topic for m in messages if m.channel_id in channels}
+        if set(topics) <= seen:
+            return
+        time.sleep(0.25)
+    pytest.fail(f"the recorder flushed no message of {sorted(set(topics) - seen)} in "
+                f"{timeout:.0f} s")
+
+
 def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_path):
     bag = tmp_path / "killed"
     handle, _ = start_run(g, time_limit=60.0)
     _start_recorder(g, bag)
-    time.sleep(2.0)
+    topics = ("/joint_states", "/clock", "/mocap/frames", "/estimator/objects", "/scene")
+    _wait_until_flushed(bag, topics)
     g.kill("recorder", signal.SIGKILL)
     _, _, scanned = recorder.scan_mcap(next(bag.glob("*.mcap")))
     if recorder.bag_is_complete(bag):  # killed between two checkpoints
@@ -328,7 +345,7 @@ def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_
     else:  # killed during a checkpoint: the complete records are recovered
         counts = _read_back(recorder.recover_bag(bag))
     assert sum(counts.values()) == len(scanned)
-    for topic in ("/joint_states", "/clock", "/mocap/frames", "/estimator/objects", "/scene"):
+    for topic in topics:
         assert counts[topic] > 0, topic
     end_run(g, handle)
 

@@ -383,6 +383,10 @@ def test_bad_input_is_dropped_and_the_node_keeps_working(setup):
     ours.pub_trajectory.publish(ragged)
     graph.wait_for(lambda: {"joint_names", "joint_nan", "quaternion_norm"} <= set(bridge.dropped)
                    and bridge.rejected.get("trajectory") == 1, 10.0, "the drops")
+    # The refusal stops the arm; that stop reaches the Franka side asynchronously, so wait
+    # for it before counting, or it is taken for the answer to the good plan below.
+    graph.wait_for(lambda: any(is_stop(t) for t in franka.trajectories), 10.0,
+                   "the stop after the refusal")
     count = len(franka.trajectories)
     ours.send(plan())
     assert not is_stop(wait_trajectories(graph, franka, count + 1, "a good plan after"))

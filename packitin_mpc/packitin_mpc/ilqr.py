@@ -9,7 +9,9 @@ optimiser state. Per iteration:
 1. the nominal controls are rolled out from the current state, step by step;
 2. dynamics and sensor derivatives come from mjd_transitionFD at every k-th step (the paper's
    set-interval derivative skipping) on a thread pool, linearly interpolated in between; the
-   pool starts on each knot as soon as the nominal rollout has reached it;
+   pool starts on each knot as soon as the nominal rollout has reached it; at knots where the
+   robot touches no object, on the model without the objects (the same arm block, at a
+   twentieth of the cost);
 3. a backward pass with Levenberg-Marquardt regularisation on Q_uu;
 4. a line search over step sizes whose candidate controls follow the linearised feedback
    (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out one candidate per
@@ -19,6 +21,7 @@ optimiser state. Per iteration:
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -83,7 +86,7 @@ class ILQR:
                                            for i in range(3)]
         self.reduced = np.concatenate([positions, m.nv + np.array(positions, dtype=int)])
         self.nx = self.reduced.size
-        n_arm = len(world.arm_dof)
+        n_arm = self._n_arm = len(world.arm_dof)
         half = self.nx // 2
         self._arm_rows = np.r_[0:n_arm, half:half + n_arm]  # arm q and qd in the reduced state
         self._robot_bodies = {b for b in range(1, m.nbody)
@@ -102,12 +105,24 @@ class ILQR:
         self.cost = TaskCost(weights, np.array([0.0, 0.0, -held_mass * 9.81]), self.nx)
         self.u_low, self.u_high = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1]
 
-        self._knots = sorted(set(range(0, self.T, self.interval)) | {self.T - 1, self.T})
+        # Knots every `interval` steps and at T; the last span interpolates towards the
+        # derivatives at T (computed there for the sensors' C, D in any case).
+        self._knots = sorted(set(range(0, self.T, self.interval)) | {self.T})
         self._over_controls = Interpolation(self._knots, self.T)     # A, B: steps 0..T-1
         self._over_states = Interpolation(self._knots, self.T + 1)   # C, D: steps 0..T
 
+        # The robot without the container's objects, for knots where it touches none of them.
+        self._robot_world = World(world.scene, dataclasses.replace(
+            world.options, include_objects=False, mismatch=None))
+        add_yaw_sensor(self._robot_world)
+        robot_model = self._robot_world.model
+        if [robot_model.sensor(i).name for i in range(robot_model.nsensor)] != \
+                [m.sensor(i).name for i in range(m.nsensor)]:
+            raise ValueError("the robot-only model must have the same sensors")
+
         self.threads = max(1, int(threads))
         self._datas = [mujoco.MjData(m) for _ in range(self.threads)]
+        self._robot_datas = [mujoco.MjData(robot_model) for _ in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         # One single-threaded Rollout per worker, fed from the pool: for the line search's few
         # candidates this measured 1.4x faster than one Rollout with its own threads.
@@ -237,24 +252,56 @@ class ILQR:
             held_xaxis=S[:, self.sensor[HELD_XAXIS_SENSOR]])
 
     def _fd_at(self, t: int, worker: int):
+        """A, B (reduced state) and C, D (sensors) at step t, forward differences."""
         m, d = self.model, self._datas[worker]
         mujoco.mj_setState(m, d, self.X[t], FULL_STATE)
         d.ctrl[:] = self.U[min(t, self.T - 1)]
         # The solver starts where the nominal rollout's did at this step: the nominal step is
         # reproduced, and the result does not depend on which worker computed what before.
         d.qacc_warmstart[:] = self._warmstarts[t]
-        n = 2 * m.nv + m.na
-        A = np.zeros((n, n))
-        B = np.zeros((n, self.nu))
-        C = np.zeros((m.nsensordata, n))
-        D = np.zeros((m.nsensordata, self.nu))
         mujoco.mj_forward(m, d)  # contacts of this state, for _quasi_static below
         untouched = self._untouched_objects(d)
-        mujoco.mjd_transitionFD(m, d, self.eps, False, A, B, C, D)
-        r = self.reduced
-        A_r, B_r = A[np.ix_(r, r)], B[r]
+        if len(untouched) == len(self._object_body_index):
+            A_r, B_r, C_r, D = self._fd_robot_alone(d, worker)
+        else:
+            n = 2 * m.nv + m.na
+            A = np.zeros((n, n))
+            B = np.zeros((n, self.nu))
+            C = np.zeros((m.nsensordata, n))
+            D = np.zeros((m.nsensordata, self.nu))
+            mujoco.mjd_transitionFD(m, d, self.eps, False, A, B, C, D)
+            r = self.reduced
+            A_r, B_r, C_r = A[np.ix_(r, r)], B[r], C[:, r]
         self._quasi_static(A_r, B_r, untouched)
-        return A_r, B_r, C[:, r], D
+        return A_r, B_r, C_r, D
+
+    def _fd_robot_alone(self, d: mujoco.MjData, worker: int):
+        """When the robot touches no object, its dynamics and the sensors do not depend on the
+        objects (they are other constraint islands): finite differences on the model without
+        them, 14 state columns instead of the whole scene's (measured identical to the full
+        model's arm block, at about a twentieth of the cost)."""
+        robot = self._robot_world
+        rm, rd = robot.model, self._robot_datas[worker]
+        rd.time = d.time
+        rd.qpos[robot.arm_qpos] = d.qpos[self.world.arm_qpos]
+        rd.qvel[robot.arm_dof] = d.qvel[self.world.arm_dof]
+        rd.ctrl[:] = d.ctrl
+        rd.qacc_warmstart[robot.arm_dof] = d.qacc_warmstart[self.world.arm_dof]
+        n = 2 * rm.nv
+        A = np.zeros((n, n))
+        B = np.zeros((n, self.nu))
+        C = np.zeros((rm.nsensordata, n))
+        D = np.zeros((rm.nsensordata, self.nu))
+        mujoco.mjd_transitionFD(rm, rd, self.eps, False, A, B, C, D)
+        arm = self._arm_rows
+        columns = np.r_[robot.arm_dof, rm.nv + robot.arm_dof]
+        A_r = np.zeros((self.nx, self.nx))
+        B_r = np.zeros((self.nx, self.nu))
+        C_r = np.zeros((rm.nsensordata, self.nx))
+        A_r[np.ix_(arm, arm)] = A[np.ix_(columns, columns)]
+        B_r[arm] = B[columns]
+        C_r[:, arm] = C[:, columns]
+        return A_r, B_r, C_r, D
 
     def _untouched_objects(self, d: mujoco.MjData) -> list[int]:
         """Objects that neither the robot nor, through other objects, its pushes reach."""
@@ -280,7 +327,7 @@ class ILQR:
         several hundred that change from step to step), which no push of the robot causes."""
         half, dt = self.nx // 2, self.model.opt.timestep
         for i in objects:
-            cols = 7 + 3 * i + np.arange(3)
+            cols = self._n_arm + 3 * i + np.arange(3)
             for rows in (cols, half + cols):
                 A[rows, :] = 0.0
                 B[rows, :] = 0.0
@@ -341,43 +388,47 @@ class ILQR:
         return A, B, C, D
 
     def _backward(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):
+        """Gains k, K of the regularised Gauss-Newton backward pass. With H = (Q_uu + rI)^-1,
+        k = -H Q_u and K = -H Q_ux, the value function's update K^T Q_uu K + K^T Q_ux +
+        Q_ux^T K folds into Q_ux^T M Q_ux with the 7x7 M = H Q_uu H - 2H: a few small
+        products per step instead of the 51x51 stacked ones (the recursion is bound by numpy's
+        per-call overhead, so fewer calls is what counts). The gains are formed after the
+        recursion, in one batched product."""
         T, nx, nu = self.T, self.nx, self.nu
-        # Q's blocks from one product per step: F = [A B], Q = l + F^T V F over (x, u).
-        F = np.concatenate([A, B], axis=2)                       # (T, nx, nx + nu)
-        l_z = np.concatenate([l_x[:T], l_u], axis=1)             # (T, nx + nu)
-        l_zz = np.empty((T, nx + nu, nx + nu))
-        l_zz[:, :nx, :nx] = l_xx[:T]
-        l_zz[:, nx:, :nx] = l_ux
-        l_zz[:, :nx, nx:] = l_ux.transpose(0, 2, 1)
-        l_zz[:, nx:, nx:] = l_uu
-        eye = np.eye(nu)
-        G = np.zeros((nx + nu, nx))    # [I; K]: V_xx = G^T Q_zz G, V_x = G^T (Q_z + Q_zz g)
-        G[:nx] = np.eye(nx)
-        g = np.zeros(nx + nu)          # [0; k]
+        F_T = np.concatenate([A, B], axis=2).transpose(0, 2, 1).copy()   # (T, nx + nu, nx)
+        A_T, B_T = F_T[:, :nx], F_T[:, nx:]
+        l_z = np.concatenate([l_x[:T], l_u], axis=1)
+        H = np.empty((T, nu, nu))
+        Q_u_all = np.empty((T, nu))
+        Q_ux_all = np.empty((T, nu, nx))
+        factor = np.empty((nu, nu))
         while True:
             V_x, V_xx = l_x[T].copy(), l_xx[T].copy()
-            k = np.zeros((T, nu))
-            K = np.zeros((T, nu, nx))
+            regularization = self.regularization * np.eye(nu)
             ok = True
-            regularization = self.regularization * eye
             for t in range(T - 1, -1, -1):
-                Ft = F[t]
-                Q_z = l_z[t] + Ft.T @ V_x
-                Q_zz = l_zz[t] + Ft.T @ (V_xx @ Ft)
-                Q_uu_reg = Q_zz[nx:, nx:] + regularization
-                try:
-                    np.linalg.cholesky(Q_uu_reg)  # positive definite, or more regularisation
-                except np.linalg.LinAlgError:
+                Q_z = l_z[t] + F_T[t] @ V_x
+                Q_u = Q_z[nx:]
+                B_T_V = B_T[t] @ V_xx
+                Q_ux = l_ux[t] + B_T_V @ A[t]
+                Q_uu = l_uu[t] + B_T_V @ B[t]
+                Q_uu_reg = Q_uu + regularization
+                factor[:] = Q_uu_reg
+                # Positive definite, or more regularisation (a pivot under 1e-12 is singular).
+                if mujoco.mju_cholFactor(factor, 1e-12) < nu:
                     ok = False
                     break
-                gains = np.linalg.solve(Q_uu_reg, np.column_stack([Q_z[nx:], Q_zz[nx:, :nx]]))
-                k[t], K[t] = -gains[:, 0], -gains[:, 1:]   # from Q_u and Q_ux
-                G[nx:], g[nx:] = K[t], k[t]
-                V_x = G.T @ (Q_z + Q_zz @ g)
-                V_xx = G.T @ (Q_zz @ G)
-                V_xx = 0.5 * (V_xx + V_xx.T)
+                H_t = np.linalg.inv(Q_uu_reg)
+                N = (H_t @ Q_uu @ H_t - 2.0 * H_t) @ Q_ux
+                V_x = Q_z[:nx] + N.T @ Q_u
+                V_xx = l_xx[t] + A_T[t] @ (V_xx @ A[t]) + Q_ux.T @ N
+                V_xx += V_xx.T
+                V_xx *= 0.5
+                H[t], Q_u_all[t], Q_ux_all[t] = H_t, Q_u, Q_ux
             # Non-finite values propagate to the first step's value function: one check.
             if ok and np.all(np.isfinite(V_x)) and np.all(np.isfinite(V_xx)):
+                k = -np.einsum("tij,tj->ti", H, Q_u_all)
+                K = -(H @ Q_ux_all)
                 self.K = K
                 return k, K
             self.regularization = min(1e8, max(1e-6, self.regularization * 10.0))
@@ -399,8 +450,10 @@ class ILQR:
         dx = np.zeros((n, arm.size))
         candidates = np.zeros((n, self.T, self.nu))
         for t in range(self.T):
-            u = np.clip(self.U[t] + (feedforward[t] + dx @ K_arm_T[t]), self.u_low, self.u_high)
-            candidates[:, t] = u
+            u = candidates[:, t]
+            np.add(feedforward[t] + dx @ K_arm_T[t], self.U[t], out=u)
+            np.maximum(u, self.u_low, out=u)   # np.clip costs several times more per call
+            np.minimum(u, self.u_high, out=u)
             dx = dx @ A_arm_T[t] + (u - self.U[t]) @ B_arm_T[t]
         # Backtracking in rounds of one candidate per worker, the largest steps first: the
         # best of the first round that improves is taken (most cycles need one round).

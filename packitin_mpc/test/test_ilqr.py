@@ -170,3 +170,88 @@ def test_derivatives_in_contact_do_not_depend_on_the_thread_count():
     for other in results[1:]:
         for name, a, b in zip("ABCD", results[0], other, strict=True):
             assert np.array_equal(a, b), (name, np.abs(a - b).max())
+
+
+def textbook_gains(A, B, l_x, l_u, l_xx, l_uu, l_ux, regularization):
+    """The regularised Gauss-Newton backward pass written out (Tassa et al. 2012, eq. 11)."""
+    T, nu = B.shape[0], B.shape[2]
+    V_x, V_xx = l_x[T], l_xx[T]
+    k, K = np.zeros((T, nu)), np.zeros((T, nu, A.shape[1]))
+    for t in range(T - 1, -1, -1):
+        Q_x, Q_u = l_x[t] + A[t].T @ V_x, l_u[t] + B[t].T @ V_x
+        Q_xx = l_xx[t] + A[t].T @ V_xx @ A[t]
+        Q_ux = l_ux[t] + B[t].T @ V_xx @ A[t]
+        Q_uu = l_uu[t] + B[t].T @ V_xx @ B[t]
+        reg = Q_uu + regularization * np.eye(nu)
+        k[t], K[t] = -np.linalg.solve(reg, Q_u), -np.linalg.solve(reg, Q_ux)
+        V_x = Q_x + K[t].T @ Q_uu @ k[t] + K[t].T @ Q_u + Q_ux.T @ k[t]
+        V_xx = Q_xx + K[t].T @ Q_uu @ K[t] + K[t].T @ Q_ux + Q_ux.T @ K[t]
+    return k, K
+
+
+def test_the_backward_pass_gives_the_textbook_gains(free_space_world):
+    optimizer = ILQR(free_space_world, load_weights(), derivative_interval=10)
+    T, nx, nu = optimizer.T, optimizer.nx, optimizer.nu
+    rng = np.random.default_rng(3)
+    A = np.eye(nx) + 0.05 * rng.standard_normal((T, nx, nx))
+    B = 0.05 * rng.standard_normal((T, nx, nu))
+
+    def psd(n, count):
+        M = rng.standard_normal((count, n, n))
+        return M @ M.transpose(0, 2, 1) / n + 0.1 * np.eye(n)
+
+    l_xx, l_uu = psd(nx, T + 1), psd(nu, T)
+    l_ux = 0.05 * rng.standard_normal((T, nu, nx))
+    l_x, l_u = rng.standard_normal((T + 1, nx)), rng.standard_normal((T, nu))
+    optimizer.regularization = 0.3
+    k, K = optimizer._backward(A, B, l_x, l_u, l_xx, l_uu, l_ux)
+    k_ref, K_ref = textbook_gains(A, B, l_x, l_u, l_xx, l_uu, l_ux, 0.3)
+    np.testing.assert_allclose(k, k_ref, rtol=1e-8, atol=1e-10 * np.abs(k_ref).max())
+    np.testing.assert_allclose(K, K_ref, rtol=1e-8, atol=1e-10 * np.abs(K_ref).max())
+    # An indefinite control Hessian is not used: regularisation grows until it is positive.
+    l_uu[T // 2] = -10.0 * np.eye(nu)
+    optimizer.regularization = 1e-3
+    optimizer._backward(A, B, l_x, l_u, l_xx, l_uu, l_ux)
+    assert optimizer.regularization >= 1.0
+    optimizer.close()
+
+
+def test_derivatives_without_contact_come_from_the_robot_alone_and_match_the_scene():
+    """Where the robot touches no object, the knots' derivatives come from the model without
+    the objects: they must equal the whole scene's (arm block; objects stay put)."""
+    import mujoco
+
+    from packitin_mpc.ilqr import FULL_STATE
+    from packitin_sim.scene import generate_scene
+
+    scene = generate_scene(0)
+    world = World(scene, nominal_options(task_sensors=True, object_joints="slide"))
+    optimizer = ILQR(world, load_weights(), threads=1)
+    x0 = optimizer.full_state(world.data)
+    optimizer.iterate(x0, TaskTarget("PRE_PACK", PRE_PACK_TARGET))  # controls that move
+    optimizer.X[0] = x0
+    optimizer._nominal_and_derivatives()
+    m, d = optimizer.model, optimizer._datas[0]
+    assert len(optimizer._object_body_index) == 5
+    robot_alone = optimizer._fd_robot_alone
+    calls = []
+    optimizer._fd_robot_alone = lambda *args: calls.append(1) or robot_alone(*args)
+    for t in (0, 40, 100):
+        fast = optimizer._fd_at(t, 0)
+        mujoco.mj_setState(m, d, optimizer.X[t], FULL_STATE)
+        d.ctrl[:] = optimizer.U[min(t, optimizer.T - 1)]
+        d.qacc_warmstart[:] = optimizer._warmstarts[t]
+        mujoco.mj_forward(m, d)
+        assert len(optimizer._untouched_objects(d)) == 5, "the robot must be in free space"
+        n = 2 * m.nv
+        A, B = np.zeros((n, n)), np.zeros((n, m.nu))
+        C, D = np.zeros((m.nsensordata, n)), np.zeros((m.nsensordata, m.nu))
+        mujoco.mjd_transitionFD(m, d, optimizer.eps, False, A, B, C, D)
+        r = optimizer.reduced
+        full = [A[np.ix_(r, r)], B[r], C[:, r], D]
+        optimizer._quasi_static(full[0], full[1], list(range(5)))
+        for name, a, b in zip("ABCD", fast, full, strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(1.0, np.abs(b).max()),
+                                       err_msg=f"{name} at step {t}")
+    assert len(calls) == 3
+    optimizer.close()

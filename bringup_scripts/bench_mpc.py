@@ -4,8 +4,11 @@
 Runs the MPC in closed loop against the ROS-free emulator on a generated scene (PRE-PACK
 towards the container's centre, so trajectories move) and times one iLQR iteration per cycle,
 with the default derivative skipping and, in the same run, with derivatives at every step.
-Reports the median iteration time, its phases and the replans per second. Ends with one JSON
-line. Usage: bench_mpc.py [--cycles 60] [--seed 0] [--interval 10]
+Then packs the object into the same scene (planned pack pose and G, to FINE-TUNE or 12 s) and
+reports the iterations whose horizon touches an object apart from those in free motion (the
+derivatives of free-motion knots come from the robot alone, contact knots from the whole
+scene). Reports median iteration times, their phases and the replans per second. Ends with
+one JSON line. Usage: bench_mpc.py [--cycles 60] [--seed 0] [--interval 10]
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ ros_isolation.isolate_this_process()
 import numpy as np  # noqa: E402
 
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
+from packitin_planner.placement import PlacementPlanner  # noqa: E402
 from packitin_sim.emulator import Emulator  # noqa: E402
 from packitin_sim.scene import generate_scene  # noqa: E402
 from packitin_sim.world import World, WorldOptions  # noqa: E402
@@ -37,14 +41,38 @@ def measure(scene, interval: int, cycles: int) -> dict:
     stats = []
     loop = ClosedLoop(emulator, mpc)
     loop.run(time_limit=cycles * loop.cycle, on_cycle=lambda plan, _: stats.append(plan.stats))
+    mpc.optimizer.close()
     stats = stats[2:]  # the first cycles include allocation and warm-up
+    return {"interval": interval, **summary(stats)}
+
+
+def summary(stats: list) -> dict:
     median = lambda key: statistics.median(getattr(s, key) for s in stats)
     total = median("total_time")
-    return {"interval": interval, "cycles": len(stats), "iteration_ms": round(total * 1e3, 2),
+    return {"cycles": len(stats), "iteration_ms": round(total * 1e3, 2),
             "derivatives_ms": round(median("derivative_time") * 1e3, 2),
             "backward_ms": round(median("backward_time") * 1e3, 2),
             "rollouts_ms": round(median("rollout_time") * 1e3, 2),
             "replans_per_s": round(1.0 / total, 1)}
+
+
+def measure_packing(scene, time_limit: float = 12.0) -> dict:
+    """A whole packing run: iterations with a contact knot and without, apart."""
+    with PlacementPlanner(scene) as planner:
+        placement = planner.plan(seed=0)
+    emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
+    mpc = PackingMPC(scene, MPCOptions())
+    mpc.set_goal(placement.pack_pos, list(placement.collision_objects), placement.pack_quat)
+    stats = []
+    result = ClosedLoop(emulator, mpc).run(time_limit=time_limit, stop_at_fine_tune=True,
+                                           on_cycle=lambda plan, _: stats.append(plan.stats))
+    mpc.optimizer.close()
+    stats = stats[2:]
+    contact = [s for s in stats if s.contact_knots > 0]
+    free = [s for s in stats if s.contact_knots == 0]
+    return {"outcome": result.outcome, "G": list(placement.collision_objects),
+            "free": summary(free) if free else None,
+            "contact": summary(contact) if contact else None}
 
 
 def main() -> None:
@@ -66,9 +94,20 @@ def main() -> None:
     default, every_step = results
     speedup = every_step["iteration_ms"] / default["iteration_ms"]
     print(f"skipping speed-up: {speedup:.2f}x")
+    packing = measure_packing(scene)
+    print(f"packing run ({packing['outcome']}, G = {packing['G']}):")
+    for kind in ("free", "contact"):
+        r = packing[kind]
+        if r is None:
+            print(f"  {kind:7s}: no iterations")
+            continue
+        print(f"  {kind:7s}: {r['cycles']:4d} iterations, median {r['iteration_ms']:6.1f} ms "
+              f"(rollout + FD {r['derivatives_ms']:.1f}, backward {r['backward_ms']:.1f}, "
+              f"line search {r['rollouts_ms']:.1f}) -> {r['replans_per_s']:.1f} replans/s")
     print(json.dumps({"benchmark": "mpc", "scene_seed": args.seed, "objects":
                       len(scene.placed_objects), "default": default, "every_step": every_step,
-                      "speedup_vs_every_step": round(speedup, 2), "goal_replans_per_s": 25.0,
+                      "speedup_vs_every_step": round(speedup, 2), "packing": packing,
+                      "goal_replans_per_s": 25.0,
                       "goal_met": default["replans_per_s"] >= 25.0}))
 
 

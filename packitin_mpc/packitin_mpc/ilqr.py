@@ -9,9 +9,9 @@ optimiser state. Per iteration:
 1. the nominal controls are rolled out from the current state, step by step;
 2. dynamics and sensor derivatives come from mjd_transitionFD at every k-th step (the paper's
    set-interval derivative skipping) on a thread pool, linearly interpolated in between; the
-   pool starts on each knot as soon as the nominal rollout has reached it; at knots where the
-   robot touches no object, on the model without the objects (the same arm block, at a
-   twentieth of the cost);
+   pool starts on each knot as soon as the nominal rollout has reached it; each knot is
+   differenced on a model of the robot and only the objects it touches there (the same
+   derivatives: the others are outside the robot's constraint island);
 3. a backward pass with Levenberg-Marquardt regularisation on Q_uu;
 4. a line search over step sizes whose candidate controls follow the linearised feedback
    (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out one candidate per
@@ -67,6 +67,7 @@ class IterationStats:
     backward_time: float       # cost derivatives and the backward pass
     rollout_time: float        # the line search
     total_time: float
+    contact_knots: int = 0     # derivative knots where the robot touches an object
 
 
 class ILQR:
@@ -111,18 +112,13 @@ class ILQR:
         self._over_controls = Interpolation(self._knots, self.T)     # A, B: steps 0..T-1
         self._over_states = Interpolation(self._knots, self.T + 1)   # C, D: steps 0..T
 
-        # The robot without the container's objects, for knots where it touches none of them.
-        self._robot_world = World(world.scene, dataclasses.replace(
-            world.options, include_objects=False, mismatch=None))
-        add_yaw_sensor(self._robot_world)
-        robot_model = self._robot_world.model
-        if [robot_model.sensor(i).name for i in range(robot_model.nsensor)] != \
-                [m.sensor(i).name for i in range(m.nsensor)]:
-            raise ValueError("the robot-only model must have the same sensors")
+        # Models of the robot with only the objects it touches (by contact, directly or through
+        # other objects), built when first needed, for the knots' finite differences.
+        self._part_worlds: dict[tuple[int, ...], tuple[World, list[mujoco.MjData]]] = {}
+        self._part_lock = threading.Lock()
 
         self.threads = max(1, int(threads))
         self._datas = [mujoco.MjData(m) for _ in range(self.threads)]
-        self._robot_datas = [mujoco.MjData(robot_model) for _ in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         # One single-threaded Rollout per worker, fed from the pool: for the line search's few
         # candidates this measured 1.4x faster than one Rollout with its own threads.
@@ -137,6 +133,7 @@ class ILQR:
         self.K = np.zeros((self.T, self.nu, self.nx))
         self.regularization = 1e-3
         self.current_cost = np.inf
+        self._contact_knots = 0
 
     # ---- interface -------------------------------------------------------------------------
     def reset_controls(self) -> None:
@@ -181,7 +178,7 @@ class ILQR:
         self.current_cost = best_cost
         return IterationStats(best_cost, cost_before - best_cost, accepted_alpha,
                               self.regularization, derivative_time, backward_time, rollout_time,
-                              time.perf_counter() - start)
+                              time.perf_counter() - start, self._contact_knots)
 
     def held_position(self, t: int = 0) -> np.ndarray:
         return self.S[t, self.sensor[HELD_POS_SENSOR]].copy()
@@ -252,7 +249,8 @@ class ILQR:
             held_xaxis=S[:, self.sensor[HELD_XAXIS_SENSOR]])
 
     def _fd_at(self, t: int, worker: int):
-        """A, B (reduced state) and C, D (sensors) at step t, forward differences."""
+        """A, B (reduced state) and C, D (sensors) at step t, forward differences, and whether
+        the robot touches an object there."""
         m, d = self.model, self._datas[worker]
         mujoco.mj_setState(m, d, self.X[t], FULL_STATE)
         d.ctrl[:] = self.U[min(t, self.T - 1)]
@@ -261,46 +259,68 @@ class ILQR:
         d.qacc_warmstart[:] = self._warmstarts[t]
         mujoco.mj_forward(m, d)  # contacts of this state, for _quasi_static below
         untouched = self._untouched_objects(d)
-        if len(untouched) == len(self._object_body_index):
-            A_r, B_r, C_r, D = self._fd_robot_alone(d, worker)
-        else:
-            n = 2 * m.nv + m.na
-            A = np.zeros((n, n))
-            B = np.zeros((n, self.nu))
-            C = np.zeros((m.nsensordata, n))
-            D = np.zeros((m.nsensordata, self.nu))
-            mujoco.mjd_transitionFD(m, d, self.eps, False, A, B, C, D)
-            r = self.reduced
-            A_r, B_r, C_r = A[np.ix_(r, r)], B[r], C[:, r]
+        touched = tuple(i for i in range(len(self._object_body_index)) if i not in untouched)
+        A_r, B_r, C_r, D = self._fd_touched_part(d, worker, touched)
         self._quasi_static(A_r, B_r, untouched)
-        return A_r, B_r, C_r, D
+        return A_r, B_r, C_r, D, bool(touched)
 
-    def _fd_robot_alone(self, d: mujoco.MjData, worker: int):
-        """When the robot touches no object, its dynamics and the sensors do not depend on the
-        objects (they are other constraint islands): finite differences on the model without
-        them, 14 state columns instead of the whole scene's (measured identical to the full
-        model's arm block, at about a twentieth of the cost)."""
-        robot = self._robot_world
-        rm, rd = robot.model, self._robot_datas[worker]
-        rd.time = d.time
-        rd.qpos[robot.arm_qpos] = d.qpos[self.world.arm_qpos]
-        rd.qvel[robot.arm_dof] = d.qvel[self.world.arm_dof]
-        rd.ctrl[:] = d.ctrl
-        rd.qacc_warmstart[robot.arm_dof] = d.qacc_warmstart[self.world.arm_dof]
-        n = 2 * rm.nv
+    def _part_world(self, touched: tuple[int, ...], worker: int):
+        with self._part_lock:
+            if touched not in self._part_worlds:
+                scene = self.world.scene
+                names = {self.world.object_names[i] for i in touched}
+                part_scene = dataclasses.replace(scene, placed_objects=[
+                    p for p in scene.placed_objects if p.name in names])
+                part = World(part_scene, dataclasses.replace(self.world.options, mismatch=None))
+                add_yaw_sensor(part)
+                if part.model.nsensordata != self.model.nsensordata:
+                    raise ValueError("a part model must have the same sensors")
+                datas = [mujoco.MjData(part.model) for _ in range(self.threads)]
+                self._part_worlds[touched] = (part, datas)
+            part, datas = self._part_worlds[touched]
+        return part, datas[worker]
+
+    def _fd_touched_part(self, d: mujoco.MjData, worker: int, touched: tuple[int, ...]):
+        """Finite differences on the model of the robot and the touched objects only. The
+        others are not in the robot's constraint island: nothing in it depends on them, and
+        leaving them out takes their columns and contacts off every perturbed step (measured
+        identical to the whole scene's, 0.11 ms instead of 2 ms with no object touched)."""
+        w = self.world
+        part, pd = self._part_world(touched, worker)
+        pm = part.model
+        pd.time = d.time
+        pd.qpos[part.arm_qpos] = d.qpos[w.arm_qpos]
+        pd.qvel[part.arm_dof] = d.qvel[w.arm_dof]
+        pd.ctrl[:] = d.ctrl
+        pd.qacc_warmstart[part.arm_dof] = d.qacc_warmstart[w.arm_dof]
+        nq_object = 7 if w.options.object_joints == "free" else 3
+        nv_object = 6 if w.options.object_joints == "free" else 3
+        part_columns, columns = list(part.arm_dof), list(range(self._n_arm))
+        for j, i in enumerate(touched):
+            qa, pa = int(w.object_qpos[i]), int(part.object_qpos[j])
+            pd.qpos[pa:pa + nq_object] = d.qpos[qa:qa + nq_object]
+            va, pva = int(w.object_dof[i]), int(part.object_dof[j])
+            pd.qvel[pva:pva + nv_object] = d.qvel[va:va + nv_object]
+            pd.qacc_warmstart[pva:pva + nv_object] = d.qacc_warmstart[va:va + nv_object]
+            geom, part_geom = int(w.object_geoms[i]), int(part.object_geoms[j])
+            pm.geom_quat[part_geom] = self.model.geom_quat[geom]  # measured orientation
+            part_columns += [pva, pva + 1, pva + 2]
+            columns += [self._n_arm + 3 * i + k for k in range(3)]
+        n = 2 * pm.nv
         A = np.zeros((n, n))
         B = np.zeros((n, self.nu))
-        C = np.zeros((rm.nsensordata, n))
-        D = np.zeros((rm.nsensordata, self.nu))
-        mujoco.mjd_transitionFD(rm, rd, self.eps, False, A, B, C, D)
-        arm = self._arm_rows
-        columns = np.r_[robot.arm_dof, rm.nv + robot.arm_dof]
+        C = np.zeros((pm.nsensordata, n))
+        D = np.zeros((pm.nsensordata, self.nu))
+        mujoco.mjd_transitionFD(pm, pd, self.eps, False, A, B, C, D)
+        half = self.nx // 2
+        part_r = np.r_[part_columns, pm.nv + np.array(part_columns)]
+        r = np.r_[columns, half + np.array(columns)]
         A_r = np.zeros((self.nx, self.nx))
         B_r = np.zeros((self.nx, self.nu))
-        C_r = np.zeros((rm.nsensordata, self.nx))
-        A_r[np.ix_(arm, arm)] = A[np.ix_(columns, columns)]
-        B_r[arm] = B[columns]
-        C_r[:, arm] = C[:, columns]
+        C_r = np.zeros((pm.nsensordata, self.nx))
+        A_r[np.ix_(r, r)] = A[np.ix_(part_r, part_r)]
+        B_r[r] = B[part_r]
+        C_r[:, r] = C[:, part_r]
         return A_r, B_r, C_r, D
 
     def _untouched_objects(self, d: mujoco.MjData) -> list[int]:
@@ -385,6 +405,7 @@ class ILQR:
         B = self._over_controls([r[1] for r in results])
         C = self._over_states([r[2] for r in results])
         D = self._over_states([r[3] for r in results])
+        self._contact_knots = sum(r[4] for r in results)
         return A, B, C, D
 
     def _backward(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):

@@ -216,12 +216,32 @@ def test_the_backward_pass_gives_the_textbook_gains(free_space_world):
     optimizer.close()
 
 
-def test_derivatives_without_contact_come_from_the_robot_alone_and_match_the_scene():
-    """Where the robot touches no object, the knots' derivatives come from the model without
-    the objects: they must equal the whole scene's (arm block; objects stay put)."""
+def whole_scene_derivatives(optimizer, t):
+    """A, B, C, D at step t from mjd_transitionFD on the whole scene (the reference)."""
     import mujoco
 
     from packitin_mpc.ilqr import FULL_STATE
+
+    m, d = optimizer.model, optimizer._datas[0]
+    mujoco.mj_setState(m, d, optimizer.X[t], FULL_STATE)
+    d.ctrl[:] = optimizer.U[min(t, optimizer.T - 1)]
+    d.qacc_warmstart[:] = optimizer._warmstarts[t]
+    mujoco.mj_forward(m, d)
+    untouched = optimizer._untouched_objects(d)
+    n = 2 * m.nv
+    A, B = np.zeros((n, n)), np.zeros((n, m.nu))
+    C, D = np.zeros((m.nsensordata, n)), np.zeros((m.nsensordata, m.nu))
+    mujoco.mjd_transitionFD(m, d, optimizer.eps, False, A, B, C, D)
+    r = optimizer.reduced
+    full = [A[np.ix_(r, r)], B[r], C[:, r], D]
+    optimizer._quasi_static(full[0], full[1], untouched)
+    return full, untouched
+
+
+def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scene():
+    """Each knot's derivatives come from a model of the robot and only the objects it touches:
+    they must equal the whole scene's, in free motion (five objects, none touched) and with
+    the carton pressing on a can while another can stands apart."""
     from packitin_sim.scene import generate_scene
 
     scene = generate_scene(0)
@@ -231,27 +251,42 @@ def test_derivatives_without_contact_come_from_the_robot_alone_and_match_the_sce
     optimizer.iterate(x0, TaskTarget("PRE_PACK", PRE_PACK_TARGET))  # controls that move
     optimizer.X[0] = x0
     optimizer._nominal_and_derivatives()
-    m, d = optimizer.model, optimizer._datas[0]
-    assert len(optimizer._object_body_index) == 5
-    robot_alone = optimizer._fd_robot_alone
-    calls = []
-    optimizer._fd_robot_alone = lambda *args: calls.append(1) or robot_alone(*args)
     for t in (0, 40, 100):
-        fast = optimizer._fd_at(t, 0)
-        mujoco.mj_setState(m, d, optimizer.X[t], FULL_STATE)
-        d.ctrl[:] = optimizer.U[min(t, optimizer.T - 1)]
-        d.qacc_warmstart[:] = optimizer._warmstarts[t]
-        mujoco.mj_forward(m, d)
-        assert len(optimizer._untouched_objects(d)) == 5, "the robot must be in free space"
-        n = 2 * m.nv
-        A, B = np.zeros((n, n)), np.zeros((n, m.nu))
-        C, D = np.zeros((m.nsensordata, n)), np.zeros((m.nsensordata, m.nu))
-        mujoco.mjd_transitionFD(m, d, optimizer.eps, False, A, B, C, D)
-        r = optimizer.reduced
-        full = [A[np.ix_(r, r)], B[r], C[:, r], D]
-        optimizer._quasi_static(full[0], full[1], list(range(5)))
-        for name, a, b in zip("ABCD", fast, full, strict=True):
+        *part, touched = optimizer._fd_at(t, 0)
+        full, untouched = whole_scene_derivatives(optimizer, t)
+        assert not touched and len(untouched) == 5, "the robot must be in free space"
+        for name, a, b in zip("ABCD", part, full, strict=True):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(1.0, np.abs(b).max()),
-                                       err_msg=f"{name} at step {t}")
-    assert len(calls) == 3
+                                       err_msg=f"{name} at step {t}, free motion")
+    optimizer.close()
+
+    can = load_catalogue().get("tomato_can")
+    scene = upright_scene([(can, (0.52, -0.03)), (load_catalogue().get("soup_can"), (0.45, 0.12))])
+    emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
+    mpc = PackingMPC(scene, MPCOptions(threads=1))
+    mpc.set_goal(np.array([0.55, 0.0, 0.01 + 0.105 / 2]), ["tomato_can"])
+
+    class Touched(Exception):
+        pass
+
+    def stop_at_contact(plan, e):
+        if np.linalg.norm(e.external_force) > 2.0:
+            raise Touched
+
+    with pytest.raises(Touched):
+        ClosedLoop(emulator, mpc).run(time_limit=20.0, on_cycle=stop_at_contact)
+    optimizer = mpc.optimizer
+    optimizer._nominal_and_derivatives()
+    in_contact = 0
+    for t in range(0, 101, 10):
+        *part, touched = optimizer._fd_at(t, 0)
+        full, untouched = whole_scene_derivatives(optimizer, t)
+        in_contact += touched
+        assert untouched == [1] if touched else untouched == [0, 1]
+        # In contact the two models' constraint solves agree to a few 1e-9 (relative), not
+        # bit for bit.
+        for name, a, b in zip("ABCD", part, full, strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * max(1.0, np.abs(b).max()),
+                                       err_msg=f"{name} at step {t}, contact {touched}")
+    assert in_contact >= 3
     optimizer.close()

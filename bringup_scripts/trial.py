@@ -269,8 +269,21 @@ class TrialRunner:
             if not response.success:
                 raise TrialError(f"{client.srv_name} refused: {response.message}")
 
-    # s: how long a node may take to take in a new /scene before a refusal counts
+    # s: how long a node may take to catch up (take in a new /scene, receive its first joint
+    # and object states) before its refusal counts
     SCENE_CATCH_UP = 20.0
+
+    def _while_catching_up(self, attempt, refused: str):
+        """attempt() -> (answer, None) or (None, the node's reason): made again while the
+        reason says the node is catching up (CATCHING_UP), for up to SCENE_CATCH_UP s."""
+        deadline = time.monotonic() + self.SCENE_CATCH_UP
+        while True:
+            answer, why = attempt()
+            if why is None:
+                return answer
+            if not is_catching_up(why) or time.monotonic() > deadline:
+                raise TrialError(f"{refused}: {why}")
+            time.sleep(0.1)
 
     def plan(self, method: str, seed: int, timeout: float = 120.0):
         """The planner's answer in the current scene (asked again while it is catching up)."""
@@ -278,14 +291,12 @@ class TrialRunner:
 
         request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed),
                                         scene_id=self.scene.scene_id if self.scene else "")
-        deadline = time.monotonic() + self.SCENE_CATCH_UP
-        while True:
+
+        def ask():
             response = self._call(self.planner, request, timeout)
-            if response.success:
-                return response
-            if not is_catching_up(response.message) or time.monotonic() > deadline:
-                raise TrialError(f"/plan_placement refused: {response.message}")
-            time.sleep(0.1)
+            return (response, None) if response.success else (None, response.message)
+
+        return self._while_catching_up(ask, "/plan_placement refused")
 
     def pack(self, plan, time_limit: float = 20.0, timeout: float = 600.0, feedback=None):
         """Run the /pack_object goal for a plan; (result, metrics summary, wall seconds)."""
@@ -304,22 +315,18 @@ class TrialRunner:
             self._metrics = FailureMetrics(held=scene.object_to_pack.name,
                                            objects=[o.name for o in scene.objects])
         started = time.monotonic()
+
+        def send():
+            with self._lock:
+                rejections = len(self._rejections)
+            sent = self.action.send_goal_async(
+                goal, feedback_callback=(lambda m: feedback(m.feedback)) if feedback else None)
+            self._wait(sent.done, 30.0, "answer to the /pack_object goal")
+            handle = sent.result()
+            return (handle, None) if handle.accepted else (None, self._rejection(rejections))
+
         try:
-            deadline = time.monotonic() + self.SCENE_CATCH_UP
-            while True:
-                with self._lock:
-                    rejections = len(self._rejections)
-                sent = self.action.send_goal_async(
-                    goal,
-                    feedback_callback=(lambda m: feedback(m.feedback)) if feedback else None)
-                self._wait(sent.done, 30.0, "answer to the /pack_object goal")
-                handle = sent.result()
-                if handle.accepted:
-                    break
-                why = self._rejection(sent_at=rejections)
-                if not is_catching_up(why) or time.monotonic() > deadline:
-                    raise TrialError(f"the /pack_object goal was rejected: {why}")
-                time.sleep(0.1)
+            handle = self._while_catching_up(send, "the /pack_object goal was rejected")
             result_future = handle.get_result_async()
             deadline = time.monotonic() + timeout
             while not result_future.done():

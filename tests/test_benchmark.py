@@ -68,11 +68,11 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
     assert sorted(json.loads(line)["trial"] for line in lines) == list(range(6))
 
 
-@pytest.mark.xfail(strict=False, reason="once on a clean clone one Uninformed Pose trial ended "
-                   "ABORTED in one of the two runs and on its time limit in the other. One "
-                   "candidate cause is gone (a goal reaching the MPC before the new /scene, "
-                   "which aborts it: goals now carry the scene id and are refused and sent "
-                   "again); the MPC's object states are still whichever estimate came last")
+@pytest.mark.xfail(strict=False, reason="the planner plans from the estimator's last estimate "
+                   "of the settled scene, which differs from run to run by a few micrometres "
+                   "(the estimate that happens to be last in the settling burst, 0.53-0.56 s "
+                   "in), and the planner's choice can turn on that: once 1.6 degrees of yaw "
+                   "apart; earlier, once an Uninformed Pose outcome")
 def test_the_same_seed_gives_the_same_trials(two_runs):
     (a, _), (b, _) = two_runs
     first = json.loads((a / "results.json").read_text())["trials"]

@@ -277,8 +277,15 @@ class ILQR:
                     raise ValueError("a part model must have the same sensors")
                 datas = [mujoco.MjData(part.model) for _ in range(self.threads)]
                 self._part_worlds[touched] = (part, datas)
+                self._sync_orientations(touched, part)
             part, datas = self._part_worlds[touched]
         return part, datas[worker]
+
+    def _sync_orientations(self, touched: tuple[int, ...], part: World) -> None:
+        """The objects' measured orientations (slide-joint models keep them in geom_quat)."""
+        for j, i in enumerate(touched):
+            part.model.geom_quat[part.object_geoms[j]] = self.model.geom_quat[
+                self.world.object_geoms[i]]
 
     def _fd_touched_part(self, d: mujoco.MjData, worker: int, touched: tuple[int, ...]):
         """Finite differences on the model of the robot and the touched objects only. The
@@ -302,8 +309,6 @@ class ILQR:
             va, pva = int(w.object_dof[i]), int(part.object_dof[j])
             pd.qvel[pva:pva + nv_object] = d.qvel[va:va + nv_object]
             pd.qacc_warmstart[pva:pva + nv_object] = d.qacc_warmstart[va:va + nv_object]
-            geom, part_geom = int(w.object_geoms[i]), int(part.object_geoms[j])
-            pm.geom_quat[part_geom] = self.model.geom_quat[geom]  # measured orientation
             part_columns += [pva, pva + 1, pva + 2]
             columns += [self._n_arm + 3 * i + k for k in range(3)]
         n = 2 * pm.nv
@@ -362,6 +367,8 @@ class ILQR:
         the GIL); the calling thread joins them when its rollout is done."""
         knots, T = self._knots, self.T
         knot_steps = set(knots)
+        for touched, (part, _) in self._part_worlds.items():  # before any worker uses them
+            self._sync_orientations(touched, part)
         results = [None] * len(knots)
         progress = {"reached": 0, "next": 0, "stopped": False}
         changed = threading.Condition()

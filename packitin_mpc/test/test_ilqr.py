@@ -140,16 +140,11 @@ def test_the_nominal_rollout_is_mujocos_rollout_step_for_step(free_space_world):
     assert np.array_equal(optimizer.S[:-1], sensors[0])
 
 
-def test_derivatives_in_contact_do_not_depend_on_the_thread_count():
-    """Knots go to whichever worker is free first; the derivatives must not depend on which
-    one computed which (each knot's solver starts from the nominal rollout's warm start, not
-    from whatever that worker's data held), here with the carton pressing on the can."""
-    can = load_catalogue().get("tomato_can")
-    scene = upright_scene([(can, (0.52, -0.03))])
+def pressing_on_the_can(scene, options):
+    """The MPC of a scene whose tomato tin is in G, run until the carton presses on it."""
     emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
-    mpc = PackingMPC(scene, MPCOptions())
+    mpc = PackingMPC(scene, options)
     mpc.set_goal(np.array([0.55, 0.0, 0.01 + 0.105 / 2]), ["tomato_can"])
-    loop = ClosedLoop(emulator, mpc)
 
     class Touched(Exception):
         pass
@@ -159,7 +154,16 @@ def test_derivatives_in_contact_do_not_depend_on_the_thread_count():
             raise Touched
 
     with pytest.raises(Touched):
-        loop.run(time_limit=20.0, on_cycle=stop_at_contact)
+        ClosedLoop(emulator, mpc).run(time_limit=20.0, on_cycle=stop_at_contact)
+    return mpc
+
+
+def test_derivatives_in_contact_do_not_depend_on_the_thread_count():
+    """Knots go to whichever worker is free first; the derivatives must not depend on which
+    one computed which (each knot's solver starts from the nominal rollout's warm start, not
+    from whatever that worker's data held), here with the carton pressing on the can."""
+    can = load_catalogue().get("tomato_can")
+    mpc = pressing_on_the_can(upright_scene([(can, (0.52, -0.03))]), MPCOptions())
     x0, controls = mpc.optimizer.X[0].copy(), mpc.optimizer.U.copy()
     results = []
     for threads in (1, 2, 3):
@@ -260,22 +264,10 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
                                        err_msg=f"{name} at step {t}, free motion")
     optimizer.close()
 
-    can = load_catalogue().get("tomato_can")
-    scene = upright_scene([(can, (0.52, -0.03)), (load_catalogue().get("soup_can"), (0.45, 0.12))])
-    emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
-    mpc = PackingMPC(scene, MPCOptions(threads=1))
-    mpc.set_goal(np.array([0.55, 0.0, 0.01 + 0.105 / 2]), ["tomato_can"])
-
-    class Touched(Exception):
-        pass
-
-    def stop_at_contact(plan, e):
-        if np.linalg.norm(e.external_force) > 2.0:
-            raise Touched
-
-    with pytest.raises(Touched):
-        ClosedLoop(emulator, mpc).run(time_limit=20.0, on_cycle=stop_at_contact)
-    optimizer = mpc.optimizer
+    catalogue = load_catalogue()
+    scene = upright_scene([(catalogue.get("tomato_can"), (0.52, -0.03)),
+                           (catalogue.get("soup_can"), (0.45, 0.12))])
+    optimizer = pressing_on_the_can(scene, MPCOptions(threads=1)).optimizer
     optimizer._nominal_and_derivatives()
     in_contact = 0
     for t in range(0, 101, 10):

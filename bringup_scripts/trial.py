@@ -272,6 +272,10 @@ class TrialRunner:
     # s: how long a node may take to catch up (take in a new /scene, receive its first joint
     # and object states) before its refusal counts
     SCENE_CATCH_UP = 20.0
+    # In lockstep, physics waiting for a command sends no new estimates (the estimator runs on
+    # sim time): a node that subscribed after the settling burst hears none until physics
+    # moves, so each retry first advances the settled scene this many steps (20 ms).
+    CATCH_UP_STEPS = 20
 
     def _while_catching_up(self, attempt, refused: str):
         """attempt() -> (answer, None) or (None, the node's reason): made again while the
@@ -283,6 +287,8 @@ class TrialRunner:
                 return answer
             if not is_catching_up(why) or time.monotonic() > deadline:
                 raise TrialError(f"{refused}: {why}")
+            if self.lockstep:
+                self.step(self.CATCH_UP_STEPS)
             time.sleep(0.1)
 
     def plan(self, method: str, seed: int, timeout: float = 120.0):

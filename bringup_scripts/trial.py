@@ -111,7 +111,6 @@ class TrialRunner:
 
     def __init__(self, context=None, name: str = "packitin_trial", lockstep: bool = False):
         import rclpy
-        from rclpy.action import ActionClient
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_srvs.srv import SetBool
@@ -119,6 +118,7 @@ class TrialRunner:
         from packitin_msgs.action import PackObject
         from packitin_msgs.msg import ObjectStateArray, SceneDescription, TaskStatus
         from packitin_msgs.srv import PlanPlacement, ResetScene, StepSimulation
+        from packitin_sim.ros_util import ThreadSafeActionClient as ActionClient
 
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)

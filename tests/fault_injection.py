@@ -21,7 +21,6 @@ import numpy as np
 import pytest
 from action_msgs.msg import GoalStatus
 from geometry_msgs.msg import PoseStamped
-from rclpy.action import ActionClient
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -31,7 +30,7 @@ from trajectory_msgs.msg import JointTrajectory
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, RobotStatus, TaskStatus
 from packitin_msgs.srv import PlanPlacement
-from packitin_sim.ros_util import from_time
+from packitin_sim.ros_util import ThreadSafeActionClient, from_time
 
 from conftest import ProcessGraph
 
@@ -79,7 +78,7 @@ class Watch:
         n.create_subscription(TaskStatus, "/mpc/status", lambda m: self.task.append(m), LATCHED)
         self.planner = n.create_client(PlanPlacement, "/plan_placement")
         self.blackout = n.create_client(SetBool, "/hardware/mocap_blackout")
-        self.action = ActionClient(n, PackObject, "/pack_object")
+        self.action = ThreadSafeActionClient(n, PackObject, "/pack_object")
 
     # ---- recording ---------------------------------------------------------------------------
     def _on_clock(self, msg: Clock) -> None:

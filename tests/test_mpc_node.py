@@ -16,7 +16,6 @@ import pytest
 import trial
 from action_msgs.msg import GoalStatus
 from geometry_msgs.msg import PoseStamped
-from rclpy.action import ActionClient
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -37,7 +36,13 @@ from packitin_msgs.msg import (
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.hardware_node import HardwareNode
-from packitin_sim.ros_util import from_time, scene_description, set_pose, set_stamp
+from packitin_sim.ros_util import (
+    ThreadSafeActionClient,
+    from_time,
+    scene_description,
+    set_pose,
+    set_stamp,
+)
 from packitin_sim.scene import upright_scene
 
 LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -53,7 +58,7 @@ class Client:
     def __init__(self, graph, object_topic: str | None = None):
         self.graph = graph
         self.node = graph.create_node("mpc_test_client")
-        self.action = ActionClient(self.node, PackObject, "/pack_object")
+        self.action = ThreadSafeActionClient(self.node, PackObject, "/pack_object")
         self.trajectories: list[JointTrajectory] = []
         self.statuses: list[TaskStatus] = []
         self.diagnostics: list[MpcDiagnostics] = []

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.action import ActionClient
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -202,3 +205,33 @@ def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> Non
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+class ThreadSafeActionClient(ActionClient):
+    """An ActionClient whose requests may be sent from a thread other than the executor's.
+
+    rclpy's client registers a request's sequence number only after sending it; an executor
+    thread that takes the answer in between drops it ("Ignoring unexpected goal response")
+    and the future never completes (ros2/rclpy#1123, fixed upstream after the Jazzy wheels
+    this project pins). Sending and taking answers here hold one lock.
+    """
+
+    def __init__(self, *args, **kwargs):
+        self._requests_lock = threading.RLock()
+        super().__init__(*args, **kwargs)
+
+    def take_data(self):
+        with self._requests_lock:
+            return super().take_data()
+
+    def send_goal_async(self, *args, **kwargs):
+        with self._requests_lock:
+            return super().send_goal_async(*args, **kwargs)
+
+    def _cancel_goal_async(self, *args, **kwargs):
+        with self._requests_lock:
+            return super()._cancel_goal_async(*args, **kwargs)
+
+    def _get_result_async(self, *args, **kwargs):
+        with self._requests_lock:
+            return super()._get_result_async(*args, **kwargs)

@@ -29,7 +29,6 @@ class MPCOptions:
     horizon: int = 100                 # T
     timestep: float = 0.006            # dt of the model
     derivative_interval: int = 10      # derivatives every k-th step
-    derivative_refresh: int = 1        # each knot differenced afresh every n-th iteration
     threads: int = 2
     uninformed_physics: bool = False   # baseline: the container's objects removed from the model
     iterations_per_cycle: int = 1
@@ -92,8 +91,7 @@ class PackingMPC:
                                                   task_sensors=True,
                                                   object_joints=options.object_joints))
         self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
-                              options.derivative_interval, options.threads,
-                              derivative_refresh=options.derivative_refresh)
+                              options.derivative_interval, options.threads)
         self.task: PackingTask | None = None
         self._steps_clock = StepClock(options.timestep)
         self._data = mujoco.MjData(self.world.model)

@@ -72,8 +72,7 @@ class IterationStats:
 
 class ILQR:
     def __init__(self, world: World, weights: Weights, horizon: int = 100,
-                 derivative_interval: int = 10, threads: int = 2, fd_eps: float = 1e-6,
-                 derivative_refresh: int = 1):
+                 derivative_interval: int = 10, threads: int = 2, fd_eps: float = 1e-6):
         if world.options.held_mode != "rigid" or not world.options.task_sensors:
             raise ValueError("the optimiser needs a nominal world (rigid pump, task sensors)")
         add_yaw_sensor(world)
@@ -81,12 +80,6 @@ class ILQR:
         m = self.model
         self.T = int(horizon)
         self.interval = max(1, int(derivative_interval))
-        # Each knot differenced afresh every `refresh` iterations; in between it takes the
-        # previous iteration's derivatives at the same time, shifted by the steps since.
-        self.refresh = max(1, int(derivative_refresh))
-        self._previous = None            # the last iteration's A, B, C, D and contact flags
-        self._steps_since_previous = 0
-        self._iterations = 0
         self.eps = fd_eps
         self.nu = m.nu
         self.nstate = mujoco.mj_stateSize(m, FULL_STATE)
@@ -145,16 +138,13 @@ class ILQR:
     # ---- interface -------------------------------------------------------------------------
     def reset_controls(self) -> None:
         self.U[:] = 0.0
-        self._previous = None
 
     def shift(self, steps: int) -> None:
         """Warm start after time moved on by `steps` model steps."""
         if steps <= 0:
             return
-        self._steps_since_previous += steps
         if steps >= self.T:
             self.U[:] = 0.0
-            self._previous = None
             return
         self.U[:-steps] = self.U[steps:]
         self.U[-steps:] = 0.0
@@ -380,30 +370,16 @@ class ILQR:
         for touched, (part, _) in self._part_worlds.items():  # before any worker uses them
             self._sync_orientations(touched, part)
         results = [None] * len(knots)
-        fresh = list(range(len(knots)))
-        if self.refresh > 1 and self._previous is not None \
-                and self._steps_since_previous < self.interval:
-            # The other knots: the last iteration's derivatives at the same time. The first
-            # and last knots always afresh: the state planned from, and no later one to come
-            # from.
-            A0, B0, C0, D0, touched0 = self._previous
-            fresh = [i for i in range(len(knots)) if (i + self._iterations) % self.refresh == 0
-                     or i in (0, len(knots) - 1)]
-            for i in set(range(len(knots))) - set(fresh):
-                t = knots[i] + self._steps_since_previous
-                results[i] = (A0[min(t, T - 1)], B0[min(t, T - 1)], C0[min(t, T)],
-                              D0[min(t, T)], touched0[i])
         progress = {"reached": 0, "next": 0, "stopped": False}
         changed = threading.Condition()
 
         def take_knots(worker: int) -> None:
             while True:
                 with changed:
-                    n = progress["next"]
-                    if n >= len(fresh):
+                    i = progress["next"]
+                    if i >= len(knots):
                         return
-                    progress["next"] = n + 1
-                    i = fresh[n]
+                    progress["next"] = i + 1
                     while progress["reached"] < knots[i] and not progress["stopped"]:
                         changed.wait()
                     if progress["stopped"]:
@@ -437,10 +413,6 @@ class ILQR:
         C = self._over_states([r[2] for r in results])
         D = self._over_states([r[3] for r in results])
         self._contact_knots = sum(r[4] for r in results)
-        if self.refresh > 1:
-            self._previous = (A, B, C, D, [r[4] for r in results])
-            self._steps_since_previous = 0
-            self._iterations += 1
         return A, B, C, D
 
     def _backward(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):

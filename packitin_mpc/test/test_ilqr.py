@@ -282,38 +282,3 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
                                        err_msg=f"{name} at step {t}, contact {touched}")
     assert in_contact >= 3
     optimizer.close()
-
-
-def test_knots_refreshed_every_other_iteration_stay_close_on_a_smooth_motion(free_space_world):
-    """derivative_refresh 2: half the inner knots come from the previous iteration, shifted by
-    the steps since; on a smooth motion A and B stay within 1 % of fresh ones, and fewer
-    knots are differenced."""
-    target = TaskTarget("PRE_PACK", PRE_PACK_TARGET)
-    reference = ILQR(free_space_world, load_weights(), threads=1)
-    x0 = reference.full_state(free_space_world.data)
-    for _ in range(3):
-        reference.iterate(x0, target)
-    lagged = ILQR(free_space_world, load_weights(), threads=1, derivative_refresh=2)
-    lagged.U[:] = reference.U
-    lagged.X[0] = x0
-    lagged._nominal_and_derivatives()
-    shift = 4
-    lagged.shift(shift)
-    reference.shift(shift)
-    x1 = lagged.X[shift].copy()  # the state the nominal reached: the next plan starts there
-    calls = []
-    fd_at = lagged._fd_at
-    lagged._fd_at = lambda t, worker: calls.append(t) or fd_at(t, worker)
-    lagged.X[0] = reference.X[0] = x1
-    stale = lagged._nominal_and_derivatives()
-    fresh = reference._nominal_and_derivatives()
-    assert 0 in calls and lagged.T in calls and len(calls) < len(lagged._knots)
-    for name, a, b in zip("AB", stale[:2], fresh[:2], strict=True):
-        error = np.linalg.norm(a - b) / np.linalg.norm(b)
-        assert error < 0.01, (name, error)
-    lagged.reset_controls()  # a new goal: every knot afresh
-    calls.clear()
-    lagged._nominal_and_derivatives()
-    assert len(calls) == len(lagged._knots)
-    lagged.close()
-    reference.close()

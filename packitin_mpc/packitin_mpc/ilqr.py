@@ -290,8 +290,11 @@ class ILQR:
     def _fd_touched_part(self, d: mujoco.MjData, worker: int, touched: tuple[int, ...]):
         """Finite differences on the model of the robot and the touched objects only. The
         others are not in the robot's constraint island: nothing in it depends on them, and
-        leaving them out takes their columns and contacts off every perturbed step (measured
-        identical to the whole scene's, 0.11 ms instead of 2 ms with no object touched)."""
+        leaving them out takes their columns and contacts off every perturbed step (0.11 ms
+        instead of 2 ms with no object touched). Measured against the whole scene's: equal
+        bit for bit in free motion, to a few 1e-9 in contact; where the held object grazes a
+        wall the whole scene's solve also couples the arm's rows to resting objects' positions
+        (entries of thousands, noise of the shared solver), which these do not have."""
         w = self.world
         part, pd = self._part_world(touched, worker)
         pm = part.model

@@ -112,16 +112,14 @@ class TrialRunner:
     def __init__(self, context=None, name: str = "packitin_trial", lockstep: bool = False):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_srvs.srv import SetBool
 
         from packitin_msgs.action import PackObject
         from packitin_msgs.msg import ObjectStateArray, SceneDescription, TaskStatus
         from packitin_msgs.srv import PlanPlacement, ResetScene, StepSimulation
+        from packitin_sim.ros_util import LATCHED
         from packitin_sim.ros_util import ThreadSafeActionClient as ActionClient
 
-        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                             reliability=ReliabilityPolicy.RELIABLE)
         self.node = rclpy.create_node(name, context=context)
         self.executor = SingleThreadedExecutor(context=self.node.context)
         self.executor.add_node(self.node)
@@ -129,7 +127,7 @@ class TrialRunner:
         self.scene = None
         self._metrics: FailureMetrics | None = None
         n = self.node
-        n.create_subscription(SceneDescription, "/scene", self._on_scene, latched)
+        n.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED)
         n.create_subscription(ObjectStateArray, "/ground_truth/objects", self._on_truth, 10)
         n.create_subscription(ObjectStateArray, "/estimator/objects", self._on_estimate, 10)
         self._rejections: list[str] = []  # "goal rejected: ..." statuses of the MPC, in order

@@ -32,6 +32,8 @@ from packitin_sim.emulator import Emulator  # noqa: E402
 from packitin_sim.scene import generate_scene  # noqa: E402
 from packitin_sim.world import World, WorldOptions  # noqa: E402
 
+GOAL = 25.0  # replans per second, on this 2-core machine
+
 
 def measure(scene, interval: int, cycles: int) -> dict:
     emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
@@ -56,12 +58,12 @@ def summary(stats: list) -> dict:
             "replans_per_s": round(1.0 / total, 1)}
 
 
-def measure_packing(scene, time_limit: float = 12.0) -> dict:
+def measure_packing(scene, interval: int, time_limit: float = 12.0) -> dict:
     """A whole packing run: iterations with a contact knot and without, apart."""
     with PlacementPlanner(scene) as planner:
         placement = planner.plan(seed=0)
     emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
-    mpc = PackingMPC(scene, MPCOptions())
+    mpc = PackingMPC(scene, MPCOptions(derivative_interval=interval))
     mpc.set_goal(placement.pack_pos, list(placement.collision_objects), placement.pack_quat)
     stats = []
     result = ClosedLoop(emulator, mpc).run(time_limit=time_limit, stop_at_fine_tune=True,
@@ -94,7 +96,7 @@ def main() -> None:
     default, every_step = results
     speedup = every_step["iteration_ms"] / default["iteration_ms"]
     print(f"skipping speed-up: {speedup:.2f}x")
-    packing = measure_packing(scene)
+    packing = measure_packing(scene, args.interval)
     print(f"packing run ({packing['outcome']}, G = {packing['G']}):")
     for kind in ("free", "contact"):
         r = packing[kind]
@@ -104,11 +106,17 @@ def main() -> None:
         print(f"  {kind:7s}: {r['cycles']:4d} iterations, median {r['iteration_ms']:6.1f} ms "
               f"(rollout + FD {r['derivatives_ms']:.1f}, backward {r['backward_ms']:.1f}, "
               f"line search {r['rollouts_ms']:.1f}) -> {r['replans_per_s']:.1f} replans/s")
+    # The goal holds for the whole task: free motion (PRE-PACK) and iterations in contact.
+    free_met = default["replans_per_s"] >= GOAL
+    contact_met = packing["contact"] is not None and packing["contact"]["replans_per_s"] >= GOAL
+    print(f"goal {GOAL:g} replans/s: free motion {'met' if free_met else 'missed'}, in contact "
+          f"{'met' if contact_met else 'missed'}")
     print(json.dumps({"benchmark": "mpc", "scene_seed": args.seed, "objects":
                       len(scene.placed_objects), "default": default, "every_step": every_step,
                       "speedup_vs_every_step": round(speedup, 2), "packing": packing,
-                      "goal_replans_per_s": 25.0,
-                      "goal_met": default["replans_per_s"] >= 25.0}))
+                      "goal_replans_per_s": GOAL,
+                      "goal_met_free_motion": free_met, "goal_met_in_contact": contact_met,
+                      "goal_met": free_met and contact_met}))
 
 
 if __name__ == "__main__":

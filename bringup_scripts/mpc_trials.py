@@ -141,6 +141,7 @@ def run_scene(job: dict) -> dict:
            "final_distance": round(result.final_distance, 4),
            "height_above_pack": round(float(held[2] - pack[2]), 4),
            "pack": np.round(pack, 4).tolist(), "G": G, "cycles": result.cycles,
+           "retries": mpc.task.retries,
            "iteration_ms": round(result.mean_iteration_time * 1e3, 1),
            "wall_s": round(time.perf_counter() - wall, 1)}
     if job["trace"]:
@@ -155,7 +156,8 @@ def line(r: dict) -> str:
     return (f"seed {r['seed']:3d}: {r['outcome']:8s} stage {r['stage']:9s} base {base}  "
             f"max F {r['max_ee_force']:6.1f} N  mean F {r['mean_ee_force']:5.2f} N  "
             f"dist {100 * r['final_distance']:5.1f} cm  dz {100 * r['height_above_pack']:5.1f} "
-            f"cm  |G| {len(r['G'])}  {r['iteration_ms']:.0f} ms/it  ({r['wall_s']:.0f} s)")
+            f"cm  |G| {len(r['G'])}  retries {r['retries']}  {r['iteration_ms']:.0f} ms/it  "
+            f"({r['wall_s']:.0f} s)")
 
 
 def main() -> None:

@@ -151,7 +151,12 @@ def test_estimator_killed_the_mpc_holds_and_resumes_when_it_is_back(g):
     assert_arm_holds(g, t_stale + 0.8)
     hold = np.array(w.holds_since(t_kill)[-1].points[0].positions)
     assert np.abs(w.joints[-1][1] - hold).max() < 0.05  # within the PD's give in contact
-    assert not w.plans_since(t_stale), "plans from stale object states"
+    # No plan from a state the last object states are state_timeout older than. By the plans'
+    # stamps (the state's sim time), not by arrival: on a loaded machine a hold for another
+    # reason (a late joint state) can come before the last legitimate plans arrive.
+    last_fresh = t_kill + SLACK + STATE_TIMEOUT
+    stale = [p for p in w.plans_since(t_kill) if _stamp(p) > last_fresh]
+    assert not stale, f"plans from stale object states, stamped {[_stamp(p) for p in stale]}"
 
     g.start("estimator")
     t_restart = w.sim_time

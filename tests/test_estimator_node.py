@@ -107,12 +107,17 @@ class Feeder:
         set_pose(msg.pose, pos, quat)
         self.pub_poses[body].publish(msg)
 
-    def latest(self, stamp=None) -> dict[str, ObjectState]:
-        """The latest estimate (stamped `stamp`, if given) by object name, waiting for it."""
+    def latest(self, stamp=None, then: int = 0) -> dict[str, ObjectState]:
+        """The latest estimate (stamped `stamp`, if given) by object name, waiting for it, and
+        then for `then` more estimates (joint states and frames of one stamp come on separate
+        topics: the first estimate at a stamp may predate that stamp's frame)."""
         def ready():
             return self.estimates and (stamp is None
                                        or _stamp(self.estimates[-1]) >= stamp - 1e-6)
         self.graph.wait_for(ready, 20.0, f"an estimate stamped {stamp}")
+        count = len(self.estimates)
+        self.graph.wait_for(lambda: len(self.estimates) >= count + then, 20.0,
+                            f"{then} more estimates")
         return {o.name: o for o in self.estimates[-1].objects}
 
     def warnings(self, text: str) -> list[Log]:
@@ -169,7 +174,7 @@ def test_with_every_body_visible_the_estimates_are_the_measurements(fed):
     node, feeder, scene = fed
     poses = measured_poses(scene)
     t = stream(feeder, 1.0, 0.3, poses)
-    estimate = feeder.latest(stamp=t)
+    estimate = feeder.latest(stamp=t, then=2)
     assert set(estimate) == {TUNA, SOUP, HELD}
     for name, (pos, quat) in poses.items():
         state = estimate[name]

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from action_msgs.msg import GoalStatus
 from geometry_msgs.msg import PoseStamped
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
@@ -30,12 +30,10 @@ from trajectory_msgs.msg import JointTrajectory
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, RobotStatus, TaskStatus
 from packitin_msgs.srv import PlanPlacement
-from packitin_sim.ros_util import ThreadSafeActionClient, from_time
+from packitin_sim.ros_util import LATCHED, ThreadSafeActionClient, from_time
 
 from conftest import ProcessGraph
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 SENSOR = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
                     reliability=ReliabilityPolicy.BEST_EFFORT)
 SCENE_SEED = 4

@@ -17,7 +17,6 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import Log
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -35,15 +34,13 @@ from packitin_msgs.msg import (
 )
 from packitin_sim import panda
 from packitin_sim.hardware_node import HardwareNode
-from packitin_sim.ros_util import scene_description, set_pose, to_time
+from packitin_sim.ros_util import LATCHED, scene_description, set_pose, to_time
 from packitin_sim.world import World, WorldOptions
 
 NAMES = list(panda.JOINT_NAMES)
 ESTIMATOR_EXE = str(Path(sys.executable).parent / "packitin_estimator")
 ESTIMATOR_YAML = str(Path(__file__).resolve().parent.parent
                      / "packitin_estimator/config/estimator.yaml")
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 TUNA, SOUP, HELD = "tuna_can", "soup_can", "passata"
 UNIT = np.array([1.0, 0.0, 0.0, 0.0])
 

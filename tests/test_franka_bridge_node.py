@@ -14,7 +14,6 @@ from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -33,7 +32,7 @@ from packitin_msgs.msg import (
 )
 from packitin_msgs.srv import SetPump
 from packitin_sim import panda
-from packitin_sim.ros_util import from_time, set_pose, to_time
+from packitin_sim.ros_util import LATCHED, from_time, set_pose, to_time
 
 OURS = list(panda.JOINT_NAMES)
 FR3 = [f"fr3_joint{i}" for i in range(1, 8)]
@@ -43,8 +42,6 @@ UNIT = (1.0, 0.0, 0.0, 0.0)
 YAW_90 = (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))
 BRIDGE_YAML = str(Path(__file__).resolve().parent.parent
                   / "packitin_franka_bridge/config/franka_bridge.yaml")
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 FF = np.array([2.0, -3.0, 1.5, 4.0, -0.5, 0.25, 0.1])  # feed-forward without gravity, Nm
 
 

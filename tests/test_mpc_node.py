@@ -17,7 +17,7 @@ import trial
 from action_msgs.msg import GoalStatus
 from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
@@ -37,6 +37,7 @@ from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.hardware_node import HardwareNode
 from packitin_sim.ros_util import (
+    LATCHED,
     ThreadSafeActionClient,
     from_time,
     scene_description,
@@ -45,8 +46,6 @@ from packitin_sim.ros_util import (
 )
 from packitin_sim.scene import upright_scene
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 # One tuna can in the crate's far corner; the carton goes to the opposite side: free space.
 SCENE = upright_scene([(load_catalogue().get("tuna_can"), (0.62, 0.08))], scene_id="one_can")
 PACK = (0.5, -0.05, 0.01 + 0.105 / 2)  # the carton standing on the floor

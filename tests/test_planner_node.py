@@ -12,17 +12,14 @@ import numpy as np
 import pytest
 import trial
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import Marker, MarkerArray
 
 from packitin_msgs.msg import ObjectState, ObjectStateArray, SceneDescription
 from packitin_msgs.srv import PlanPlacement
 from packitin_planner.planner_node import PlannerNode
-from packitin_sim.ros_util import from_pose, scene_description, set_pose
+from packitin_sim.ros_util import LATCHED, from_pose, scene_description, set_pose
 from packitin_sim.scene import GeneratorSettings, generate_scene
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 # A full container (no collision-free placement): G is never empty.
 SCENE = generate_scene(0, settings=GeneratorSettings(free_space="none"))
 PARAMS_FILE = Path(__file__).resolve().parent.parent / "packitin_planner/config/planner.yaml"

@@ -12,13 +12,14 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 from rosbags.rosbag2 import Reader
 from ruamel.yaml import YAML
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from packitin_msgs.msg import SceneDescription
+from packitin_sim.ros_util import LATCHED
 
 SCRIPTS = Path(__file__).resolve().parent.parent / "bringup_scripts"
 RECORDER = SCRIPTS / "recorder.py"
@@ -28,8 +29,6 @@ sys.path.insert(0, str(SCRIPTS))
 import recorder  # noqa: E402
 import replay  # noqa: E402
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
 TOPICS = ("/chatter", "/joint_states", "/scene")
 
 

@@ -265,8 +265,12 @@ class BagRecorder:
             if storage.chunk.bio.tell():
                 storage.close_chunk()  # at the end of the data section; sets _data_end
             self._data_end = bio.tell()
-            self.writer.close()  # summary + footer + metadata.yaml; _KeepOpen ignores close()
-            self.writer.storage = storage
+            try:
+                self.writer.close()  # summary + footer + metadata.yaml; _KeepOpen ignores close()
+            finally:
+                # A SIGINT (KeyboardInterrupt) inside close() must not leave the writer without
+                # its storage: close() after it truncates back to the data end and finishes.
+                self.writer.storage = storage
             bio.flush()
             if fsync:
                 os.fsync(bio.fileno())

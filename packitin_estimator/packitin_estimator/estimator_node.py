@@ -60,8 +60,8 @@ from packitin_msgs.msg import (
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import (
-    LATCHED,
     SENSOR,
+    LatchedSubscription,
     declare,
     declare_pose_topics,
     from_time,
@@ -152,7 +152,8 @@ class EstimatorNode(Node):
         self.pub = self.create_publisher(ObjectStateArray, "/estimator/objects", 10)
         self.pub_cost = self.create_publisher(Float64, "~/update_time", 10)
         self._cost_window: list[float] = []
-        self.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED)
+        self.scene_subscription = LatchedSubscription(self, SceneDescription, "/scene",
+                                                      self._on_scene)
         self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR)
         self.create_subscription(MocapFrame, "/mocap/frames", self._on_mocap, SENSOR)
         if self.params["use_pump_state"]:

@@ -70,6 +70,7 @@ from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import (
     LATCHED,
     SENSOR,
+    LatchedSubscription,
     declare,
     from_pose,
     from_time,
@@ -311,8 +312,8 @@ class MpcNode(Node):
         self.pub_trajectory = self.create_publisher(JointTrajectory, "/joint_trajectory", 10)
         self.pub_status = self.create_publisher(TaskStatus, "/mpc/status", LATCHED)
         self.pub_diagnostics = self.create_publisher(MpcDiagnostics, "/mpc/diagnostics", 10)
-        self.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED,
-                                 callback_group=scene_group)
+        self.scene_subscription = LatchedSubscription(self, SceneDescription, "/scene",
+                                                      self._on_scene, callback_group=scene_group)
         self.create_subscription(RobotStatus, "/robot_status", self._on_robot_status, SENSOR,
                                  callback_group=inputs)
         self.create_subscription(PumpState, "/pump/state", self._on_pump, SENSOR,

@@ -38,7 +38,14 @@ from packitin_planner.placement import (
     PlanningInputError,
 )
 from packitin_sim.catalogue import ObjectSpec, load_catalogue
-from packitin_sim.ros_util import LATCHED, declare, run_node, set_pose, to_pose
+from packitin_sim.ros_util import (
+    LATCHED,
+    LatchedSubscription,
+    declare,
+    run_node,
+    set_pose,
+    to_pose,
+)
 from packitin_sim.scene import Scene
 from packitin_sim.scene_msg import poses_from_states, scene_from_description
 
@@ -127,8 +134,8 @@ class PlannerNode(Node):
         if self.params["scene_file"]:
             self._set_scene(Scene.load(self.params["scene_file"]))
         else:
-            self.create_subscription(SceneDescription, "/scene", self._on_scene, LATCHED,
-                                     callback_group=inputs)
+            self.scene_subscription = LatchedSubscription(
+                self, SceneDescription, "/scene", self._on_scene, callback_group=inputs)
         self.pub_markers = self.create_publisher(MarkerArray, "/plan_placement/markers", LATCHED)
         self.create_service(PlanPlacement, "/plan_placement", self._on_plan,
                             callback_group=planning)

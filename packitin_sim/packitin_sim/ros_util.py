@@ -9,6 +9,7 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.action import ActionClient
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -235,3 +236,50 @@ class ThreadSafeActionClient(ActionClient):
     def _get_result_async(self, *args, **kwargs):
         with self._requests_lock:
             return super()._get_result_async(*args, **kwargs)
+
+
+class LatchedSubscription:
+    """A transient-local subscription made again every `retry_period` s (steady clock) until
+    its first message arrives.
+
+    A latched sample reaches a late joiner when its reader matches the publisher's writer; once
+    in a loaded test run a restarted estimator's reader never got the hardware's /scene and the
+    node waited for minutes. A fresh reader is a fresh match. After the first message this is
+    a plain subscription (live messages to a matched reader are delivered reliably).
+    """
+
+    def __init__(self, node: Node, msg_type, topic: str, callback, *,
+                 retry_period: float = 5.0, callback_group=None):
+        self._node, self._type, self._topic = node, msg_type, topic
+        self._callback, self._group = callback, callback_group
+        self.retry_period = float(retry_period)
+        self.received = False
+        self.resubscriptions = 0  # readers made again because nothing had arrived
+        self.subscription = self._subscribe()
+        self._timer = node.create_timer(self.retry_period, self._retry,
+                                        callback_group=callback_group,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _subscribe(self):
+        return self._node.create_subscription(self._type, self._topic, self._on_message,
+                                              LATCHED, callback_group=self._group)
+
+    def _on_message(self, msg) -> None:
+        if not self.received:
+            self.received = True
+            self._timer.cancel()
+        self._callback(msg)
+
+    def _retry(self) -> None:
+        if self.received:
+            self._timer.cancel()
+            return
+        self.resubscriptions += 1
+        # Said once, then every minute or so: a node may legitimately wait long for its source.
+        if self.resubscriptions == 1 or \
+                self.resubscriptions % max(1, round(60.0 / self.retry_period)) == 0:
+            self._node.get_logger().warn(
+                f"nothing on {self._topic} after {self.resubscriptions * self.retry_period:g} s:"
+                f" subscribing again (a missed latched sample is replayed to a new reader)")
+        old, self.subscription = self.subscription, self._subscribe()
+        self._node.destroy_subscription(old)

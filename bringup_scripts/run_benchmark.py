@@ -20,6 +20,11 @@ table beside the paper's), DIR/failure_metrics.png (box plots of M_pos, M_rot an
 successful and failed trials, like the paper's failure-mode figure) and with --bags a bag per
 trial in DIR/bags; DIR/trials.jsonl gets a line per trial as it ends. Ends with one JSON
 line: the success count of each method.
+
+--resume keeps the finished trials of DIR/trials.jsonl (a run interrupted with Ctrl-C, or one
+too long for a sitting) and runs only the others: the same scenes, methods and settings, which
+DIR/run.json records and a resume must match. Trials that ended in an error are run again. Each
+trial records the commit it ran at; results.json lists them all under config.commits.
 """
 
 from __future__ import annotations
@@ -94,6 +99,48 @@ def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True
                 pass
             seed += 1
     return scenes
+
+
+def trial_key(method: str, seed: int, scene_file: str) -> tuple:
+    return method, int(seed), scene_file
+
+
+def run_settings(args) -> dict:
+    """What decides a trial's outcome besides its scene and method: a resume must match it."""
+    return {"seed": args.seed, "profile": args.profile, "free_space": args.free_space,
+            "mode": args.mode, "time_limit": args.time_limit, "overrides": args.extra}
+
+
+def finished_trials(out: Path, settings: dict, trials: list[Trial]) -> dict:
+    """trial key -> result of the trials in out/trials.jsonl that a resume keeps: those of the
+    planned trials that did not end in an error. Raises BenchmarkError when out holds trials
+    of other settings."""
+    recorded, path = out / "run.json", out / "trials.jsonl"
+    if not recorded.exists():
+        if path.exists() and path.read_text().strip():
+            raise BenchmarkError(f"{out} has trials but no run.json saying what they ran with: "
+                                 f"use another --out")
+        return {}
+    try:
+        before = json.loads(recorded.read_text())
+    except (OSError, ValueError) as error:
+        raise BenchmarkError(f"cannot read {recorded}: {error}") from None
+    if before != json.loads(json.dumps(settings)):
+        changed = sorted(k for k in set(before) | set(settings)
+                         if before.get(k) != json.loads(json.dumps(settings.get(k))))
+        raise BenchmarkError(f"{out} holds trials run with other settings ({', '.join(changed)}"
+                             f"): resume with the same ones, or use another --out")
+    planned = {trial_key(t.method, t.seed, t.scene_file.name) for t in trials}
+    kept = {}
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            result = json.loads(line)
+            key = trial_key(result["method"], result["seed"], result["scene_file"])
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short when the run was killed
+        if key in planned and result.get("outcome") != "error":
+            kept[key] = result
+    return kept
 
 
 def plan_trials(scenes, methods) -> list[Trial]:
@@ -301,6 +348,8 @@ def parse_args(argv):
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")
     parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the finished trials in --out and run only the others")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.workers < 1 or args.seed < 0 or args.time_limit <= 0:
         raise BenchmarkError("--scenes and --workers must be >= 1, --seed >= 0, --time-limit > 0")
@@ -357,14 +406,36 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run_benchmark: {error}", file=sys.stderr)
         return 1
     trials = plan_trials(scenes, args.methods)
+    settings = run_settings(args)
+    try:
+        kept = finished_trials(args.out, settings, trials) if args.resume else {}
+    except BenchmarkError as error:
+        print(f"run_benchmark: {error}", file=sys.stderr)
+        return 2
     results: list[dict] = []
+    for t in trials:
+        earlier = kept.get(trial_key(t.method, t.seed, t.scene_file.name))
+        if earlier is not None:
+            results.append({**earlier, "trial": t.index})
+    remaining = [t for t in trials
+                 if trial_key(t.method, t.seed, t.scene_file.name) not in kept]
     lock = threading.Lock()
-    bar = tqdm(total=len(trials), desc="trials", unit="trial", disable=None)
+    bar = tqdm(total=len(trials), initial=len(results), desc="trials", unit="trial",
+               disable=None)
 
     partial = args.out / "trials.jsonl"  # one line per finished trial: an interrupted run
-    partial.write_text("")                # keeps what it measured
+    if not args.resume:                   # keeps what it measured
+        partial.write_text("")
+    elif partial.exists() and partial.read_text()[-1:] not in ("", "\n"):
+        with partial.open("a") as f:      # end a line cut short by a kill: the next
+            f.write("\n")                 # trial's line must not join it
+    (args.out / "run.json").write_text(json.dumps(settings) + "\n")
+    if args.resume:
+        print(f"resuming: {len(results)} finished trial(s) kept, {len(remaining)} to run",
+              file=sys.stderr)
 
     def on_done(t: Trial, result: dict) -> None:
+        result["commit"] = version
         with lock:
             results.append(result)
             with partial.open("a") as f:
@@ -375,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
 
     domains = ros_isolation.distinct_domain_ids(args.workers)
     workers = [Worker(k, args, profiles, on_done, domains[k]) for k in range(args.workers)]
-    threads = [threading.Thread(target=w.run, args=(trials[k::args.workers],), daemon=True)
+    threads = [threading.Thread(target=w.run, args=(remaining[k::args.workers],), daemon=True)
                for k, w in enumerate(workers)]
     signal.signal(signal.SIGINT, lambda *_: [w.stop.set() for w in workers])
     for thread in threads:
@@ -396,7 +467,9 @@ def main(argv: list[str] | None = None) -> int:
               "methods": args.methods, "profile": args.profile, "workers": args.workers,
               "free_space": args.free_space, "mode": args.mode, "time_limit": args.time_limit,
               "overrides": args.extra,
-              "command": command, "commit": version, "wall_time": time.monotonic() - started}
+              "command": command, "commit": version,
+              "commits": sorted({r.get("commit", "unknown") for r in results}),
+              "resumed_trials": len(kept), "wall_time": time.monotonic() - started}
     summary = summarise(results, args.methods)
     (args.out / "results.json").write_text(json.dumps(
         {"config": config, "methods": summary, "trials": results}, indent=2) + "\n")

@@ -4,6 +4,7 @@ same seed giving the same trials."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -82,6 +83,43 @@ def test_the_same_seed_gives_the_same_trials(two_runs):
     for x, y in zip(first, second, strict=True):
         assert x["pack_pose"] == pytest.approx(y["pack_pose"], abs=2e-3)
         assert x["plan_cost"] == pytest.approx(y["plan_cost"], rel=0.05, abs=1e-3)
+
+
+def test_a_resumed_benchmark_runs_only_the_trials_it_lacks(two_runs, tmp_path):
+    source, _ = two_runs[0]
+    out = tmp_path / "resumed"
+    shutil.copytree(source, out, ignore=shutil.ignore_patterns("logs"))
+    lines = (out / "trials.jsonl").read_text().splitlines()
+    kept = [json.loads(line) for line in lines[:4]]
+    # Two trials lost, the last line cut short by a kill.
+    (out / "trials.jsonl").write_text("\n".join(lines[:4]) + "\n" + lines[4][:40])
+    params = out.parent / "graph.yaml"
+    params.write_text("planner:\n  num_samples: 30\n")
+    proc = _benchmark(out, params, "--resume")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "4 finished trial(s) kept, 2 to run" in proc.stderr
+    results = json.loads((out / "results.json").read_text())
+    trials = results["trials"]
+    assert len(trials) == 6 and [t["trial"] for t in trials] == list(range(6))
+    assert results["config"]["resumed_trials"] == 4
+    by_key = {(t["method"], t["seed"]): t for t in trials}
+    for earlier in kept:  # kept as they were, not run again
+        again = by_key[(earlier["method"], earlier["seed"])]
+        assert again["trial_wall_time"] == earlier["trial_wall_time"]
+    rerun = [t for t in trials if (t["method"], t["seed"]) not in
+             {(k["method"], k["seed"]) for k in kept}]
+    assert len(rerun) == 2 and all(t["outcome"] == "timeout" and t["commit"] for t in rerun)
+    assert len((out / "trials.jsonl").read_text().splitlines()) == 7  # 4 + the cut one + 2
+
+    # Other settings in the same folder: refused, and the folder is left as it was.
+    before = (out / "trials.jsonl").read_text()
+    other = subprocess.run(
+        [sys.executable, str(SCRIPT), "--scenes", "2", "--seed", "5", "--time-limit", "0.7",
+         "--out", str(out), "--params", str(params), "--resume"],
+        env=ros_isolation.isolated_ros_env(), capture_output=True, text=True, timeout=120)
+    assert other.returncode == 2 and other.stderr.strip().count("\n") == 0
+    assert "other settings (time_limit)" in other.stderr
+    assert (out / "trials.jsonl").read_text() == before
 
 
 def test_bad_arguments_exit_with_one_line(tmp_path):

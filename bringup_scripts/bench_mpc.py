@@ -8,7 +8,7 @@ Then packs the object into the same scene (planned pack pose and G, to FINE-TUNE
 reports the iterations whose horizon touches an object apart from those in free motion (the
 derivatives of free-motion knots come from the robot alone, contact knots from the whole
 scene). Reports median iteration times, their phases and the replans per second. Ends with
-one JSON line. Usage: bench_mpc.py [--cycles 60] [--seed 0] [--interval 10]
+one JSON line. Usage: bench_mpc.py [--cycles 60] [--seed 0] [--interval 20]
 """
 
 from __future__ import annotations
@@ -81,7 +81,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="MPC replans per second, T = 100.")
     parser.add_argument("--cycles", type=int, default=60, help="MPC cycles per setting")
     parser.add_argument("--seed", type=int, default=0, help="scene seed")
-    parser.add_argument("--interval", type=int, default=10, help="default derivative interval")
+    parser.add_argument("--interval", type=int, default=MPCOptions().derivative_interval,
+                        help="derivative interval to measure (default: the MPC's)")
     args = parser.parse_args()
     if args.cycles < 5 or args.interval < 1:
         raise SystemExit("bench_mpc: --cycles must be >= 5 and --interval >= 1")

@@ -22,6 +22,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 import ros_isolation
+from packitin_mpc.controller import MPCOptions
 from packitin_mpc.mpc_node import MpcNode
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
@@ -205,7 +206,7 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
         assert d.derivative_time + d.backward_pass_time + d.rollout_time <= d.iteration_time
         assert math.isfinite(d.cost) and math.isfinite(d.cost_reduction)
         assert 0.0 <= d.step_size <= 1.0 and d.regularization > 0.0
-        assert d.derivative_interval == 10
+        assert d.derivative_interval == MPCOptions().derivative_interval
     assert 2.0 < diagnostics[-1].replan_rate < 100.0
     assert client.feedback and client.feedback[-1].feedback.execution_time > 0.0
 

@@ -5,7 +5,7 @@ mpc:
   ros__parameters:
     horizon: 100                   # T, model steps of the optimised trajectory (0.6 s)
     timestep: 0.006                # s, dt of the MPC's model
-    derivative_interval: 10        # finite-difference derivatives every k-th step
+    derivative_interval: 20        # finite-difference derivatives every k-th step
     threads: 2                     # derivative and rollout threads
     iterations_per_cycle: 1        # iLQR iterations per published trajectory
     uninformed_physics: false      # the Uninformed Physics baseline: no container objects

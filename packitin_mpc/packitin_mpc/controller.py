@@ -28,7 +28,9 @@ from packitin_sim.world import World, nominal_options
 class MPCOptions:
     horizon: int = 100                 # T
     timestep: float = 0.006            # dt of the model
-    derivative_interval: int = 10      # derivatives every k-th step
+    # Derivatives every k-th step. 20 rather than 10: the same 74 of 100 generated scenes
+    # packed in the ROS-free closed loop, and iterations in contact 1.27x faster (bench_mpc).
+    derivative_interval: int = 20
     threads: int = 2
     uninformed_physics: bool = False   # baseline: the container's objects removed from the model
     iterations_per_cycle: int = 1

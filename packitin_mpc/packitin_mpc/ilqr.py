@@ -72,7 +72,7 @@ class IterationStats:
 
 class ILQR:
     def __init__(self, world: World, weights: Weights, horizon: int = 100,
-                 derivative_interval: int = 10, threads: int = 2, fd_eps: float = 1e-6):
+                 derivative_interval: int = 20, threads: int = 2, fd_eps: float = 1e-6):
         if world.options.held_mode != "rigid" or not world.options.task_sensors:
             raise ValueError("the optimiser needs a nominal world (rigid pump, task sensors)")
         add_yaw_sensor(world)

@@ -196,8 +196,9 @@ class MpcNode(Node):
                       high=10000),
             timestep=p("timestep", 0.006, "s, dt of the MPC's model (T dt = 0.6 s in the paper)",
                        low=0.0005, high=0.05),
-            derivative_interval=p("derivative_interval", 10, "dynamics derivatives every k-th "
-                                  "step, interpolated in between", low=1, high=10000),
+            derivative_interval=p("derivative_interval", MPCOptions().derivative_interval,
+                                  "dynamics derivatives every k-th step, interpolated in "
+                                  "between", low=1, high=10000),
             threads=p("threads", 2, "threads for derivatives and rollouts", low=1, high=256),
             iterations_per_cycle=p("iterations_per_cycle", 1, "iLQR iterations per published "
                                    "trajectory", low=1, high=100),

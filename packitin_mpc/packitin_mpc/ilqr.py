@@ -15,9 +15,8 @@ optimiser state. Per iteration:
 3. a backward pass with Levenberg-Marquardt regularisation on Q_uu;
 4. a line search over step sizes whose candidate controls follow the linearised feedback
    (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out one candidate per
-   worker at a time from the largest step down, starting one step above the last accepted;
-   the best strictly better candidate of the first round that has one is accepted, otherwise
-   the regulariser grows.
+   worker at a time from the largest step down; the best strictly better candidate of the
+   first round that has one is accepted, otherwise the regulariser grows.
 """
 
 from __future__ import annotations
@@ -133,14 +132,12 @@ class ILQR:
         self._warmstarts = np.zeros((self.T + 1, m.nv))  # the nominal rollout's, per step
         self.K = np.zeros((self.T, self.nu, self.nx))
         self.regularization = 1e-3
-        self._first_alpha = 0  # index in ALPHAS the line search starts from (see there)
         self.current_cost = np.inf
         self._contact_knots = 0
 
     # ---- interface -------------------------------------------------------------------------
     def reset_controls(self) -> None:
         self.U[:] = 0.0
-        self._first_alpha = 0
 
     def shift(self, steps: int) -> None:
         """Warm start after time moved on by `steps` model steps."""
@@ -489,15 +486,12 @@ class ILQR:
             np.maximum(u, self.u_low, out=u)   # np.clip costs several times more per call
             np.minimum(u, self.u_high, out=u)
             dx = dx @ A_arm_T[t] + (u - self.U[t]) @ B_arm_T[t]
-        # Backtracking in rounds of one candidate per worker, the largest steps first, from
-        # one step above the last accepted one (in contact a third of the cycles took 0.12 or
-        # less, and a first round of 1.0 and 0.4 was then a wasted rollout); the best of the
-        # first round that improves is taken.
-        order = [*range(self._first_alpha, n), *range(self._first_alpha)]
+        # Backtracking in rounds of one candidate per worker, the largest steps first: the
+        # best of the first round that improves is taken (most cycles need one round).
         best, best_cost = None, cost_before
         for first in range(0, n, self.threads):
-            batch = order[first:first + self.threads]
-            states, sensors = self._run_rollouts(x0, candidates[batch])
+            batch = range(first, min(n, first + self.threads))
+            states, sensors = self._run_rollouts(x0, candidates[first:batch.stop])
             for j, i in enumerate(batch):
                 X = np.vstack([x0[None], states[j]])
                 S = np.vstack([sensors[j], self._terminal_sensors(X[-1])[None]])
@@ -510,7 +504,6 @@ class ILQR:
             self.regularization = min(1e8, self.regularization * 10.0)
             return 0.0, cost_before
         i, X, S = best
-        self._first_alpha = max(0, i - 1)
         self.U[:] = candidates[i]
         self.X[:], self.S[:] = X, S
         self.regularization = max(1e-6, self.regularization / 3.0)

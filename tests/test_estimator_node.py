@@ -104,14 +104,23 @@ class Feeder:
         set_pose(msg.pose, pos, quat)
         self.pub_poses[body].publish(msg)
 
-    def latest(self, stamp=None, then: int = 0) -> dict[str, ObjectState]:
+    def latest(self, stamp=None, then: int = 0, seen: str | None = None
+               ) -> dict[str, ObjectState]:
         """The latest estimate (stamped `stamp`, if given) by object name, waiting for it, and
-        then for `then` more estimates (joint states and frames of one stamp come on separate
-        topics: the first estimate at a stamp may predate that stamp's frame)."""
+        then for `then` more estimates. Joint states and frames of one stamp come on separate
+        topics: on a busy machine the estimates at a stamp may predate that stamp's frames for
+        a while, so `seen` names a body whose estimate must have been measured at `stamp`
+        (its frame has been taken in)."""
         def ready():
-            return self.estimates and (stamp is None
-                                       or _stamp(self.estimates[-1]) >= stamp - 1e-6)
-        self.graph.wait_for(ready, 20.0, f"an estimate stamped {stamp}")
+            if not self.estimates:
+                return False
+            last = self.estimates[-1]
+            if stamp is not None and _stamp(last) < stamp - 1e-6:
+                return False
+            return seen is None or any(o.name == seen and o.time_since_seen < 1e-6
+                                       for o in last.objects)
+        self.graph.wait_for(ready, 20.0, f"an estimate stamped {stamp}"
+                            + (f" with {seen} measured then" if seen else ""))
         count = len(self.estimates)
         self.graph.wait_for(lambda: len(self.estimates) >= count + then, 20.0,
                             f"{then} more estimates")
@@ -171,7 +180,7 @@ def test_with_every_body_visible_the_estimates_are_the_measurements(fed):
     node, feeder, scene = fed
     poses = measured_poses(scene)
     t = stream(feeder, 1.0, 0.3, poses)
-    estimate = feeder.latest(stamp=t, then=2)
+    estimate = feeder.latest(stamp=t, seen=HELD)
     assert set(estimate) == {TUNA, SOUP, HELD}
     for name, (pos, quat) in poses.items():
         state = estimate[name]
@@ -199,18 +208,22 @@ def test_a_body_lost_for_longer_than_the_timeout_is_predicted(fed):
         if k <= 3:
             feeder.pose(t, SOUP, *partial[SOUP])
         time.sleep(1 / 120)
-    estimate = feeder.latest(stamp=t)
+    estimate = feeder.latest(stamp=t, seen=HELD)
+    # Time since seen counts from the last sighting taken in; frames are best effort, so on a
+    # loaded host the last one or two may be lost (up to 3 frames earlier is allowed).
+    def since_last_sighting(state, seconds):
+        return seconds - 1e-6 <= state.time_since_seen <= seconds + 3 / 120 + 1e-6
     assert estimate[TUNA].source == ObjectState.SOURCE_PREDICTED
-    assert estimate[TUNA].time_since_seen == pytest.approx(t - t_seen, abs=1e-6)
+    assert since_last_sighting(estimate[TUNA], t - t_seen), estimate[TUNA].time_since_seen
     assert estimate[TUNA].time_since_seen > node.params["lost_timeout"]
     assert estimate[SOUP].source == ObjectState.SOURCE_PREDICTED
-    assert estimate[SOUP].time_since_seen == pytest.approx(12 / 120, abs=1e-6)
+    assert since_last_sighting(estimate[SOUP], 12 / 120), estimate[SOUP].time_since_seen
     assert estimate[HELD].source == ObjectState.SOURCE_OBSERVED
     # Nothing touches the hidden cans: they stay where they were last seen.
     np.testing.assert_allclose(_pos(estimate[TUNA]), poses[TUNA][0], atol=1e-3)
     # A body that comes back is observed again at once.
     t = stream(feeder, t, 0.05, poses)
-    assert feeder.latest(stamp=t)[TUNA].source == ObjectState.SOURCE_OBSERVED
+    assert feeder.latest(stamp=t, seen=HELD)[TUNA].source == ObjectState.SOURCE_OBSERVED
 
 
 BAD_INPUTS = {
@@ -245,7 +258,7 @@ def test_bad_input_is_logged_rate_limited_and_dropped_and_estimates_continue(fed
     feeder.graph.wait_for(lambda: node.dropped.get(reason, 0) >= 5, 10.0,
                           f"the estimator to drop {reason}")
     t = stream(feeder, t, 0.1, poses)
-    estimate = feeder.latest(stamp=t)
+    estimate = feeder.latest(stamp=t, seen=HELD)
     for name, (pos, _) in poses.items():  # the good bodies are measured, the bad ones dropped
         assert estimate[name].source == ObjectState.SOURCE_OBSERVED
         np.testing.assert_array_equal(_pos(estimate[name]), pos)
@@ -272,7 +285,14 @@ def test_a_new_scene_rebuilds_the_model_and_a_time_jump_back_restarts(fed):
     # The inputs' clock restarts (a simulator reset, a looped bag): the estimate restarts.
     rebuilt = node.estimator
     t = stream(feeder, 0.5, 0.1, measured_poses(other))
-    assert node.estimator is not rebuilt
+    feeder.graph.wait_for(lambda: node.estimator is not rebuilt, 10.0, "a restart")
+    # Estimates stamped 10 s and more come before the new clock's (a busy node takes in the
+    # backlog first): wait for the new clock's last stamp, its frame taken in.
+    def restarted_and_caught_up():
+        last = feeder.estimates[-1] if feeder.estimates else None
+        return last is not None and abs(_stamp(last) - t) < 1e-6 and any(
+            o.name == HELD and o.time_since_seen < 1e-6 for o in last.objects)
+    feeder.graph.wait_for(restarted_and_caught_up, 20.0, f"an estimate stamped {t:.3f} s")
     assert feeder.latest()["tea_box"].source == ObjectState.SOURCE_OBSERVED
     assert feeder.warnings("time jumped back")
 
@@ -368,7 +388,11 @@ def test_with_the_simulator_a_hidden_can_pushed_by_the_robot_is_tracked(in_proce
     error = np.linalg.norm(_pos(estimate[TUNA]) - truth[TUNA])
     hold_error = np.linalg.norm(relay.last_seen - truth[TUNA])
     assert error < 0.005 and hold_error > 0.025, (error, hold_error)
-    assert estimate[SOUP].source == ObjectState.SOURCE_OBSERVED
+    # The soup can stays in view: observed, once its frames catch up with the joint states
+    # (0.4 s behind them on a loaded host).
+    graph.wait_for(lambda: any(o.name == SOUP and o.source == ObjectState.SOURCE_OBSERVED
+                               for o in feeder.estimates[-1].objects), 20.0,
+                   "the visible soup can observed")
 
 
 def test_the_defaults_are_the_core_config_and_the_yaml(in_process_graph):
@@ -406,7 +430,7 @@ def test_the_console_script_runs_with_the_yaml_parameters(process_graph):
     t = 1.0
     while not feeder.estimates and time.monotonic() < deadline:
         t = stream(feeder, t, 0.1, poses)
-    estimate = feeder.latest()
+    estimate = feeder.latest(stamp=t, seen=HELD)
     assert estimate[TUNA].source == ObjectState.SOURCE_OBSERVED
 
 

@@ -292,7 +292,8 @@ def _start_recorder(g, bag: Path):
                                    str(bag), "--flush-period", "0.3", "--custom", "fault=test"])
     log = lambda: g.processes.log_text("recorder")
     g.watch.local.wait_for(lambda: all(f"recording {t} [" in log() for t in (
-        "/joint_states", "/scene", "/estimator/objects", "/mpc/status")), 60.0,
+        "/joint_states", "/scene", "/estimator/objects", "/mpc/status", "/joint_trajectory")),
+        60.0,
         "the recorder to subscribe to the graph's topics")
 
 
@@ -359,7 +360,10 @@ def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path)
     bag = tmp_path / "stopped"
     handle, _ = start_run(g, time_limit=60.0)
     _start_recorder(g, bag)
-    time.sleep(2.0)
+    # Mid-run: a few more plans while it records (a wait in sim time, not a fixed sleep).
+    w, t_recording = g.watch, g.watch.sim_time
+    w.local.wait_for(lambda: len(w.plans_since(t_recording + 0.5)) >= 5, 60.0,
+                     "plans while the recorder records")
     assert g.processes.stop("recorder", signal.SIGINT, timeout=30.0) == 0, \
         g.processes.log_text("recorder")
     assert recorder.bag_is_complete(bag)

@@ -368,24 +368,38 @@ def test_bad_input_is_dropped_and_the_node_keeps_working(setup):
     pose = n.create_publisher(PoseStamped, "/tuna_can/pose", 10)
     graph.wait_for(lambda: joints.get_subscription_count() and pose.get_subscription_count(),
                    10.0, "the bridge to subscribe")  # else the first messages may be lost
-    joints.publish(JointState(name=FR3[:6], position=[0.0] * 6))
-    joints.publish(JointState(name=FR3, position=[math.nan] * 7))
     bad_pose = PoseStamped()
     bad_pose.pose.orientation.w = 0.5
-    pose.publish(bad_pose)
+
+    def publish_bad_sensor_input():
+        joints.publish(JointState(name=FR3[:6], position=[0.0] * 6))
+        joints.publish(JointState(name=FR3, position=[math.nan] * 7))
+        pose.publish(bad_pose)
+
     ragged = JointTrajectory(joint_names=OURS, points=[JointTrajectoryPoint(
         positions=[0.0] * 3, time_from_start=Duration())])
     graph.wait_for(lambda: ours.pub_trajectory.get_subscription_count() > 0, 10.0,
                    "the bridge to subscribe to /joint_trajectory")
     ours.pub_trajectory.publish(ragged)
-    graph.wait_for(lambda: {"joint_names", "joint_nan", "quaternion_norm"} <= set(bridge.dropped)
-                   and bridge.rejected.get("trajectory") == 1, 10.0, "the drops")
+    # The bridge takes sensor topics best effort, beside the fake robot's 100 Hz stream: a
+    # single bad sample may be lost, so it is sent again until dropped.
+    next_send = [0.0]
+
+    def all_dropped():
+        if time.monotonic() >= next_send[0]:
+            publish_bad_sensor_input()
+            next_send[0] = time.monotonic() + 0.5
+        return {"joint_names", "joint_nan", "quaternion_norm"} <= set(bridge.dropped) \
+            and bridge.rejected.get("trajectory") == 1
+    graph.wait_for(all_dropped, 30.0, "the drops")
     # The refusal stops the arm; that stop reaches the Franka side asynchronously, so wait
     # for it before counting, or it is taken for the answer to the good plan below.
     graph.wait_for(lambda: any(is_stop(t) for t in franka.trajectories), 10.0,
                    "the stop after the refusal")
     count = len(franka.trajectories)
-    ours.send(plan())
+    # 2 s long: stamped with the latest joint state this side has taken in, which a busy
+    # executor may hand over late (a 0.4 s plan was once over before it arrived).
+    ours.send(plan(n=20))
     assert not is_stop(wait_trajectories(graph, franka, count + 1, "a good plan after"))
 
 

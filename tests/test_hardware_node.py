@@ -59,9 +59,9 @@ class Probe:
         stamp = self.wait("/clock").clock
         return stamp.sec + stamp.nanosec * 1e-9
 
-    def call(self, kind, name, request):
+    def call(self, kind, name, request, timeout=20.0):
         client = self.node.create_client(kind, name)
-        return self.graph.call(client, request, timeout=20.0)
+        return self.graph.call(client, request, timeout=timeout)
 
     def send(self, names, positions_list, times, stamp_now=True):
         msg = JointTrajectory(joint_names=list(names))
@@ -159,7 +159,10 @@ def test_pause_and_step(hardware):
 
 def test_reset_to_another_scene_and_refusal_of_a_bad_file(hardware, tmp_path):
     node, probe = hardware
-    response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(seed=5))
+    # Generating a scene settles its objects in MuJoCo: 3 s alone, 5 s beside the physics
+    # loop, 20 s in this process, which also takes /clock and /joint_states at 500 Hz.
+    response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(seed=5),
+                          timeout=90.0)
     assert response.success and response.scene.seed == 5
     probe.wait("/scene", lambda m: m.seed == 5)
     bad = tmp_path / "bad.yaml"

@@ -244,7 +244,11 @@ def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_s
     stamps = np.array([from_time(t.header.stamp) for t in client.plans()])
     gaps = np.diff(stamps)
     assert len(gaps) >= 20
-    assert gaps.min() >= 0.0375 - 1e-9, gaps.min()
+    # A plan comes sooner only when the simulator did not get there within ADVANCE_WAIT of
+    # wall time (a loaded host): the MPC counts those.
+    short = gaps[gaps < 0.0375 - 1e-9]
+    assert len(short) <= mpc.advance_waits_expired <= len(gaps) // 5, \
+        (short, mpc.advance_waits_expired)
     assert np.median(gaps) <= 0.042, np.median(gaps)  # not slower than the lead either
     print(f"{len(stamps)} plans, gaps {gaps.min() * 1e3:.1f}-{gaps.max() * 1e3:.1f} ms, "
           f"median {np.median(gaps) * 1e3:.1f} ms, {response.result.execution_time:.2f} s")

@@ -296,6 +296,7 @@ class MpcNode(Node):
         self.trajectories_published = 0
         self.holds_published = 0
         self.skipped_cycles = 0
+        self.advance_waits_expired = 0  # plans made before min_state_advance (ADVANCE_WAIT)
         self._wake = threading.Event()
 
         inputs = MutuallyExclusiveCallbackGroup()
@@ -670,6 +671,12 @@ class MpcNode(Node):
                 and time.monotonic() - episode.planned_at < ADVANCE_WAIT:
             time.sleep(ADVANCE_POLL)  # not a bad state: the simulator has not got there yet
             return True
+        if advance > 0.0 and episode.planned_from is not None \
+                and joints.stamp < episode.planned_from + advance:
+            self.advance_waits_expired += 1
+            self._warn("advance_wait", f"the joint state did not advance {advance:g} s within "
+                       f"{ADVANCE_WAIT:g} s: planning from it anyway "
+                       f"({self.advance_waits_expired} so far)")
         episode.planned_from, episode.planned_at = joints.stamp, time.monotonic()
 
         poses = {n: objects.poses[n] for n in model_objects}

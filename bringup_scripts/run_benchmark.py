@@ -71,6 +71,11 @@ class Trial:
     seed: int
     scene_file: Path
 
+    @property
+    def key(self) -> tuple:
+        """What identifies the trial across runs (a resume matches results by it)."""
+        return trial_key(self.method, self.seed, self.scene_file.name)
+
 
 def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True,
                 free_space: str = "reduced") -> list:
@@ -125,12 +130,13 @@ def finished_trials(out: Path, settings: dict, trials: list[Trial]) -> dict:
         before = json.loads(recorded.read_text())
     except (OSError, ValueError) as error:
         raise BenchmarkError(f"cannot read {recorded}: {error}") from None
-    if before != json.loads(json.dumps(settings)):
+    settings = json.loads(json.dumps(settings))  # as run.json holds them (tuples as lists)
+    if before != settings:
         changed = sorted(k for k in set(before) | set(settings)
-                         if before.get(k) != json.loads(json.dumps(settings.get(k))))
+                         if before.get(k) != settings.get(k))
         raise BenchmarkError(f"{out} holds trials run with other settings ({', '.join(changed)}"
                              f"): resume with the same ones, or use another --out")
-    planned = {trial_key(t.method, t.seed, t.scene_file.name) for t in trials}
+    planned = {t.key for t in trials}
     kept = {}
     for line in path.read_text().splitlines() if path.exists() else []:
         try:
@@ -414,11 +420,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     results: list[dict] = []
     for t in trials:
-        earlier = kept.get(trial_key(t.method, t.seed, t.scene_file.name))
+        earlier = kept.get(t.key)
         if earlier is not None:
             results.append({**earlier, "trial": t.index})
-    remaining = [t for t in trials
-                 if trial_key(t.method, t.seed, t.scene_file.name) not in kept]
+    remaining = [t for t in trials if t.key not in kept]
     lock = threading.Lock()
     bar = tqdm(total=len(trials), initial=len(results), desc="trials", unit="trial",
                disable=None)

@@ -17,6 +17,7 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import Log
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -295,6 +296,27 @@ def test_a_new_scene_rebuilds_the_model_and_a_time_jump_back_restarts(fed):
     feeder.graph.wait_for(restarted_and_caught_up, 20.0, f"an estimate stamped {t:.3f} s")
     assert feeder.latest()["tea_box"].source == ObjectState.SOURCE_OBSERVED
     assert feeder.warnings("time jumped back")
+
+
+def test_with_the_sim_clock_stopped_the_latest_inputs_are_still_estimated(in_process_graph):
+    """A paused or lockstep simulator stops /clock, and the sim-time publishing timer with it;
+    the inputs of the moment it waits at are still published (on the wall clock)."""
+    graph = in_process_graph
+    node = start_estimator(graph, ("use_sim_time", True))
+    feeder = Feeder(graph)
+    clock = feeder.node.create_publisher(Clock, "/clock", 10)
+    scene = two_cans()
+    feeder.scene(scene)
+    graph.wait_for(lambda: node.estimator is not None, 20.0, "the scene")
+    clock.publish(Clock(clock=to_time(2.0)))  # and never again
+    graph.wait_for(lambda: node.get_clock().now().nanoseconds >= 2_000_000_000, 10.0,
+                   "the node's clock at 2 s")
+    t = stream(feeder, 1.9, 0.1, measured_poses(scene))
+    estimate = feeder.latest(stamp=t, seen=HELD)
+    assert estimate[TUNA].source == ObjectState.SOURCE_OBSERVED
+    count = len(feeder.estimates)
+    time.sleep(0.3)  # nothing new: nothing more published
+    assert len(feeder.estimates) == count
 
 
 def test_a_released_held_object_is_estimated_from_the_mocap_alone(fed):

@@ -250,6 +250,9 @@ def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_s
     assert len(short) <= mpc.advance_waits_expired <= len(gaps) // 5, \
         (short, mpc.advance_waits_expired)
     assert np.median(gaps) <= 0.042, np.median(gaps)  # not slower than the lead either
+    # The object states planned from are those of the joint state's time.
+    lagging = [lag for lag in mpc.object_lags if lag > 1e-6]
+    assert len(lagging) <= mpc.advance_waits_expired, lagging
     print(f"{len(stamps)} plans, gaps {gaps.min() * 1e3:.1f}-{gaps.max() * 1e3:.1f} ms, "
           f"median {np.median(gaps) * 1e3:.1f} ms, {response.result.execution_time:.2f} s")
 

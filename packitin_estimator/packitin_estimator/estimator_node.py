@@ -40,6 +40,7 @@ import mujoco
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -162,7 +163,14 @@ class EstimatorNode(Node):
         for body in self.params["pose_bodies"]:
             self.create_subscription(PoseStamped, fmt.format(body=body),
                                      lambda msg, b=body: self._on_pose(b, msg), SENSOR)
-        self.create_timer(1.0 / float(self.params["rate"]), self._on_timer)
+        period = 1.0 / float(self.params["rate"])
+        self.create_timer(period, self._on_timer)  # on /clock under use_sim_time
+        # A paused or lockstep simulator stops /clock, and that timer with it, while inputs of
+        # the moment it waits at still come: those are published on the wall clock (planned
+        # from without them, a lockstep MPC took object states up to one period old).
+        self._published_stamp, self._published_at = -math.inf, -math.inf
+        self.create_timer(period, self._on_wall_timer,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f"waiting for /scene; publishing /estimator/objects at "
                                f"{self.params['rate']:g} Hz")
 
@@ -290,10 +298,17 @@ class EstimatorNode(Node):
             self.estimator.set_held_attached(attached)
 
     # ---- output ------------------------------------------------------------------------------
+    def _on_wall_timer(self) -> None:
+        est = self.estimator
+        if est is not None and est.data_time > self._published_stamp \
+                and time.monotonic() - self._published_at >= 1.0 / float(self.params["rate"]):
+            self._on_timer()
+
     def _on_timer(self) -> None:
         est = self.estimator
         if est is None or not math.isfinite(est.data_time):
             return
+        self._published_stamp, self._published_at = est.data_time, time.monotonic()
         start = time.perf_counter()
         estimates = est.update()
         cost = time.perf_counter() - start

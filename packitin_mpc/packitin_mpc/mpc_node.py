@@ -145,7 +145,7 @@ class Episode:
     goal_handle: object = None
     start_time: float | None = None       # s (sim): the first cycle's state stamp
     planned_from: float | None = None     # s (sim): the stamp of the last state planned from
-    planned_at: float = 0.0               # s (monotonic wall time) of that cycle
+    planned_at: float = field(default_factory=time.monotonic)  # s (wall) of that cycle
     execution_time: float = 0.0
     stage: str = PRE_PACK
     reached_fine_tune: bool = False
@@ -209,9 +209,10 @@ class MpcNode(Node):
                                  "(ObjectStateArray): the estimator's, or /ground_truth/objects"),
             min_state_advance=p("min_state_advance", 0.0, "s of sim time the joint state "
                                 "must advance past the last one planned from before the next "
-                                "cycle; 0 = plan continuously from the newest state. Under a "
-                                "lockstep simulator (lockstep_lead 0.04) 0.0375 gives one plan "
-                                "per 40 ms, as a 25 Hz MPC in real time",
+                                "cycle, and > 0 also waits for object states of the joint "
+                                "state's time; 0 = plan continuously from the newest states. "
+                                "Under a lockstep simulator (lockstep_lead 0.04) 0.0375 gives "
+                                "one plan per 40 ms, as a 25 Hz MPC in real time",
                                 low=0.0, high=10.0),
             state_timeout=p("state_timeout", 0.25, "s: the joint state is stale when none "
                             "arrived for this long (wall time); the object states are stale "
@@ -297,6 +298,7 @@ class MpcNode(Node):
         self.holds_published = 0
         self.skipped_cycles = 0
         self.advance_waits_expired = 0  # plans made before min_state_advance (ADVANCE_WAIT)
+        self.object_lags: deque = deque(maxlen=10000)  # s: joint minus object stamp, per plan
         self._wake = threading.Event()
 
         inputs = MutuallyExclusiveCallbackGroup()
@@ -666,18 +668,24 @@ class MpcNode(Node):
         self._last_good_q = joints.q.copy()
         self._last_hold = -math.inf
         advance = float(self.params["min_state_advance"])
-        if advance > 0.0 and episode.planned_from is not None \
-                and joints.stamp < episode.planned_from + advance \
-                and time.monotonic() - episode.planned_at < ADVANCE_WAIT:
-            time.sleep(ADVANCE_POLL)  # not a bad state: the simulator has not got there yet
-            return True
-        if advance > 0.0 and episode.planned_from is not None \
-                and joints.stamp < episode.planned_from + advance:
-            self.advance_waits_expired += 1
-            self._warn("advance_wait", f"the joint state did not advance {advance:g} s within "
-                       f"{ADVANCE_WAIT:g} s: planning from it anyway "
-                       f"({self.advance_waits_expired} so far)")
+        if advance > 0.0:
+            # Plan from the state the simulator waits at: joints min_state_advance on, and the
+            # object states of that moment too (the estimator publishes on a wall-clock timer:
+            # planned from as they came, they lagged the joint state by 10-30 ms).
+            early = episode.planned_from is not None \
+                and joints.stamp < episode.planned_from + advance
+            lagging = bool(model_objects) and objects.stamp < joints.stamp - 1e-6
+            if early or lagging:
+                if time.monotonic() - episode.planned_at < ADVANCE_WAIT:
+                    time.sleep(ADVANCE_POLL)  # not a bad state: the simulator is not there yet
+                    return True
+                self.advance_waits_expired += 1
+                self._warn("advance_wait", f"no joint state {advance:g} s on with object states "
+                           f"of its time within {ADVANCE_WAIT:g} s: planning from the latest "
+                           f"anyway ({self.advance_waits_expired} so far)")
         episode.planned_from, episode.planned_at = joints.stamp, time.monotonic()
+        if model_objects:
+            self.object_lags.append(joints.stamp - objects.stamp)
 
         poses = {n: objects.poses[n] for n in model_objects}
         velocities = {n: objects.velocities[n] for n in model_objects}

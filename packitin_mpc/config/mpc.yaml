@@ -11,8 +11,9 @@ mpc:
     uninformed_physics: false      # the Uninformed Physics baseline: no container objects
     object_state_topic: /estimator/objects  # or /ground_truth/objects (simulation only)
     min_state_advance: 0.0         # s of sim time the state must move on before the next
-                                   # cycle; 0 = plan continuously (the bringup scripts set
-                                   # 0.0375 under a lockstep simulator: one plan per 40 ms)
+                                   # cycle, > 0 also waiting for object states of its time;
+                                   # 0 = plan continuously (the bringup scripts set 0.0375
+                                   # under a lockstep simulator: one plan per 40 ms)
     state_timeout: 0.25            # s: joint state not received for this long (wall), or
                                    # object states this far from the joint state (sim): stale
     weights_file: ""               # per-stage cost weights; empty = config/weights.yaml

@@ -504,5 +504,6 @@ def test_a_scene_of_many_overlapping_objects_is_refused_without_a_crash(faults):
                 g.kill(name)
                 g.start(name)
         reset = g.watch.node.create_client(ResetScene, "/hardware/reset")
-        call_service(reset, ResetScene.Request(seed=SCENE_SEED), 30.0)
+        # Generating a scene: 3 s on an idle machine, over 30 s on a loaded CI host.
+        call_service(reset, ResetScene.Request(seed=SCENE_SEED), 90.0)
     assert not died, died

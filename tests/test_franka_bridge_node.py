@@ -129,6 +129,7 @@ class Graph:
                                   10)
         self.pub_trajectory = n.create_publisher(JointTrajectory, "/joint_trajectory", 10)
         self.pump = n.create_client(SetPump, "/pump/set")
+        self.robot_clock = None  # () -> s: what plans are stamped with (see send)
 
     def wait(self, topic, predicate=lambda m: True, timeout=10.0):
         self.graph.wait_for(lambda: topic in self.latest and predicate(self.latest[topic]),
@@ -136,12 +137,19 @@ class Graph:
         return self.latest[topic]
 
     def send(self, points, names=OURS, stamp=None):
-        """A plan stamped with the latest joint state's time, as the MPC stamps them."""
+        """A plan stamped with the robot's time as the bridge reckons it (`robot_clock`), or
+        else with the latest joint state's time, as the MPC stamps them. (Under CI load this
+        side's latest joint state lagged the robot's by 0.4-0.65 s, two executor hops away,
+        which the bridge rightly refused as stale; stamped with the wall clock, plans led the
+        bridge's reckoning by its own receive lag and were refused as future.)"""
         self.graph.wait_for(lambda: self.pub_trajectory.get_subscription_count() > 0, 10.0,
                             "the bridge to subscribe to /joint_trajectory")
         msg = JointTrajectory(joint_names=list(names))
-        msg.header.stamp = self.wait("/joint_states").header.stamp if stamp is None \
-            else to_time(stamp)
+        if stamp is None:
+            msg.header.stamp = to_time(self.robot_clock()) if self.robot_clock \
+                else self.wait("/joint_states").header.stamp
+        else:
+            msg.header.stamp = to_time(stamp)
         for t, q, qd, tau in points:
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(v) for v in q], velocities=[float(v) for v in qd],
@@ -164,8 +172,12 @@ def plan(n=5, dt=0.1):
 
 
 def start_bridge(graph, **overrides):
+    # Plan age and lead bounds wide enough for this process's executor under CI load: the
+    # bridge reckons the robot's time from when joint states arrive (the bounds themselves are
+    # unit-tested in test_franka_bridge_commands.py).
     settings = {"joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
-                "commands.max_plan_age": 0.5, "commands.state_timeout": 0.5,
+                "commands.max_plan_age": 0.5, "commands.max_future": 0.5,
+                "commands.state_timeout": 0.5,
                 "pose_topics.bodies": list(BODIES), "safety.force_limit": 20.0,
                 "pump.held_object": "passata", **overrides}
     return graph.add(FrankaBridgeNode(context=graph.context, parameter_overrides=[
@@ -224,6 +236,7 @@ def test_state_in_with_names_mapped_and_the_emulators_interface(setup):
 def test_commands_are_forwarded_checked_and_stopped(setup):
     graph, franka, ours = setup
     bridge = start_bridge(graph)
+    ours.robot_clock = bridge._robot_now
     ours.wait("/joint_states")
     points = plan()
     ours.send(points)
@@ -319,6 +332,7 @@ def test_pump_commands_reach_the_backend_and_errors_show_in_the_state(setup):
 def test_dry_run_sends_nothing(setup):
     graph, franka, ours = setup
     bridge = start_bridge(graph, dry_run=True)
+    ours.robot_clock = bridge._robot_now
     ours.wait("/joint_states")
     ours.send(plan())
     bad = [(t, q, qd, tau + 100.0) for t, q, qd, tau in plan()]
@@ -362,6 +376,7 @@ def test_mocap_through_the_container_and_the_scene_file(setup, tmp_path):
 def test_bad_input_is_dropped_and_the_node_keeps_working(setup):
     graph, franka, ours = setup
     bridge = start_bridge(graph)
+    ours.robot_clock = bridge._robot_now
     ours.wait("/joint_states")
     n = ours.node
     joints = n.create_publisher(JointState, "/franka/joint_states", 10)
@@ -397,9 +412,7 @@ def test_bad_input_is_dropped_and_the_node_keeps_working(setup):
     graph.wait_for(lambda: any(is_stop(t) for t in franka.trajectories), 10.0,
                    "the stop after the refusal")
     count = len(franka.trajectories)
-    # 2 s long: stamped with the latest joint state this side has taken in, which a busy
-    # executor may hand over late (a 0.4 s plan was once over before it arrived).
-    ours.send(plan(n=20))
+    ours.send(plan())
     assert not is_stop(wait_trajectories(graph, franka, count + 1, "a good plan after"))
 
 

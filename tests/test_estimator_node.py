@@ -308,9 +308,10 @@ def test_with_the_sim_clock_stopped_the_latest_inputs_are_still_estimated(in_pro
     scene = two_cans()
     feeder.scene(scene)
     graph.wait_for(lambda: node.estimator is not None, 20.0, "the scene")
-    clock.publish(Clock(clock=to_time(2.0)))  # and never again
-    graph.wait_for(lambda: node.get_clock().now().nanoseconds >= 2_000_000_000, 10.0,
-                   "the node's clock at 2 s")
+    def clock_at_two_seconds():  # /clock stands at 2 s (sent until the node has it)
+        clock.publish(Clock(clock=to_time(2.0)))
+        return node.get_clock().now().nanoseconds >= 2_000_000_000
+    graph.wait_for(clock_at_two_seconds, 20.0, "the node's clock at 2 s")
     t = stream(feeder, 1.9, 0.1, measured_poses(scene))
     estimate = feeder.latest(stamp=t, seen=HELD)
     assert estimate[TUNA].source == ObjectState.SOURCE_OBSERVED

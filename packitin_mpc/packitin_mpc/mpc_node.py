@@ -670,8 +670,8 @@ class MpcNode(Node):
         advance = float(self.params["min_state_advance"])
         if advance > 0.0:
             # Plan from the state the simulator waits at: joints min_state_advance on, and the
-            # object states of that moment too (the estimator publishes on a wall-clock timer:
-            # planned from as they came, they lagged the joint state by 10-30 ms).
+            # object states of that moment too (they come after the joint state: planned from
+            # as they came, they lagged it by up to one estimator period).
             early = episode.planned_from is not None \
                 and joints.stamp < episode.planned_from + advance
             lagging = bool(model_objects) and objects.stamp < joints.stamp - 1e-6

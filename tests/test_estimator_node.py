@@ -118,8 +118,7 @@ class Feeder:
             last = self.estimates[-1]
             if stamp is not None and _stamp(last) < stamp - 1e-6:
                 return False
-            return seen is None or any(o.name == seen and o.time_since_seen < 1e-6
-                                       for o in last.objects)
+            return seen is None or _measured_then(last, seen)
         self.graph.wait_for(ready, 20.0, f"an estimate stamped {stamp}"
                             + (f" with {seen} measured then" if seen else ""))
         count = len(self.estimates)
@@ -133,6 +132,11 @@ class Feeder:
 
 def _stamp(msg) -> float:
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def _measured_then(msg, name: str) -> bool:
+    """Whether this estimate's `name` was measured at the estimate's own stamp."""
+    return any(o.name == name and o.time_since_seen < 1e-6 for o in msg.objects)
 
 
 def _pos(state: ObjectState) -> np.ndarray:
@@ -291,8 +295,7 @@ def test_a_new_scene_rebuilds_the_model_and_a_time_jump_back_restarts(fed):
     # backlog first): wait for the new clock's last stamp, its frame taken in.
     def restarted_and_caught_up():
         last = feeder.estimates[-1] if feeder.estimates else None
-        return last is not None and abs(_stamp(last) - t) < 1e-6 and any(
-            o.name == HELD and o.time_since_seen < 1e-6 for o in last.objects)
+        return last is not None and abs(_stamp(last) - t) < 1e-6 and _measured_then(last, HELD)
     feeder.graph.wait_for(restarted_and_caught_up, 20.0, f"an estimate stamped {t:.3f} s")
     assert feeder.latest()["tea_box"].source == ObjectState.SOURCE_OBSERVED
     assert feeder.warnings("time jumped back")

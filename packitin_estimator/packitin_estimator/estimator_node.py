@@ -163,7 +163,7 @@ class EstimatorNode(Node):
         for body in self.params["pose_bodies"]:
             self.create_subscription(PoseStamped, fmt.format(body=body),
                                      lambda msg, b=body: self._on_pose(b, msg), SENSOR)
-        period = 1.0 / float(self.params["rate"])
+        self._period = period = 1.0 / float(self.params["rate"])
         self.create_timer(period, self._on_timer)  # on /clock under use_sim_time
         # A paused or lockstep simulator stops /clock, and that timer with it, while inputs of
         # the moment it waits at still come: those are published on the wall clock (planned
@@ -301,7 +301,7 @@ class EstimatorNode(Node):
     def _on_wall_timer(self) -> None:
         est = self.estimator
         if est is not None and est.data_time > self._published_stamp \
-                and time.monotonic() - self._published_at >= 1.0 / float(self.params["rate"]):
+                and time.monotonic() - self._published_at >= self._period:
             self._on_timer()
 
     def _on_timer(self) -> None:

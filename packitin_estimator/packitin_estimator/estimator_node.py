@@ -169,6 +169,7 @@ class EstimatorNode(Node):
         # the moment it waits at still come: those are published on the wall clock (planned
         # from without them, a lockstep MPC took object states up to one period old).
         self._published_stamp, self._published_at = -math.inf, -math.inf
+        self._clock_at_wall_tick = -1  # ns of the node's clock at the last wall-clock tick
         self.create_timer(period, self._on_wall_timer,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f"waiting for /scene; publishing /estimator/objects at "
@@ -300,7 +301,12 @@ class EstimatorNode(Node):
     # ---- output ------------------------------------------------------------------------------
     def _on_wall_timer(self) -> None:
         est = self.estimator
-        if est is not None and est.data_time > self._published_stamp \
+        # Only while /clock stands still (unchanged since the last wall tick): a slow
+        # simulator's moving clock keeps the sim-time timer publishing (doubling its work there
+        # is the suspect in two CI runs where a loaded graph's estimates fell 0.3-0.6 s behind).
+        clock = self.get_clock().now().nanoseconds
+        still, self._clock_at_wall_tick = clock == self._clock_at_wall_tick, clock
+        if est is not None and still and est.data_time > self._published_stamp \
                 and time.monotonic() - self._published_at >= self._period:
             self._on_timer()
 

@@ -315,9 +315,17 @@ def test_with_the_sim_clock_stopped_the_latest_inputs_are_still_estimated(in_pro
         clock.publish(Clock(clock=to_time(2.0)))
         return node.get_clock().now().nanoseconds >= 2_000_000_000
     graph.wait_for(clock_at_two_seconds, 20.0, "the node's clock at 2 s")
-    t = stream(feeder, 1.9, 0.1, measured_poses(scene))
+    poses = measured_poses(scene)
+    t = stream(feeder, 1.9, 0.1, poses)
     estimate = feeder.latest(stamp=t, seen=HELD)
     assert estimate[TUNA].source == ObjectState.SOURCE_OBSERVED
+    # A stamp's frame can come after its joint state, which was already published: the frame
+    # is still taken in, though it brings no newer stamp.
+    t += 0.01
+    feeder.joint_state(t)
+    feeder.latest(stamp=t)
+    feeder.frame(t, poses)
+    feeder.latest(stamp=t, seen=HELD)
     count = len(feeder.estimates)
     time.sleep(0.3)  # nothing new: nothing more published
     assert len(feeder.estimates) == count

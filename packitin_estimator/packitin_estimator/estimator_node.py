@@ -168,7 +168,7 @@ class EstimatorNode(Node):
         # A paused or lockstep simulator stops /clock, and that timer with it, while inputs of
         # the moment it waits at still come: those are published on the wall clock (planned
         # from without them, a lockstep MPC took object states up to one period old).
-        self._published_stamp, self._published_at = -math.inf, -math.inf
+        self._published_inputs, self._published_at = (None, -1), -math.inf
         self._clock_at_wall_tick = -1  # ns of the node's clock at the last wall-clock tick
         self.create_timer(period, self._on_wall_timer,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -306,7 +306,8 @@ class EstimatorNode(Node):
         # is the suspect in two CI runs where a loaded graph's estimates fell 0.3-0.6 s behind).
         clock = self.get_clock().now().nanoseconds
         still, self._clock_at_wall_tick = clock == self._clock_at_wall_tick, clock
-        if est is not None and still and est.data_time > self._published_stamp \
+        # New inputs, not a newer stamp: a stamp's frame can come after its joint state.
+        if est is not None and still and (est, est.inputs_taken) != self._published_inputs \
                 and time.monotonic() - self._published_at >= self._period:
             self._on_timer()
 
@@ -314,7 +315,7 @@ class EstimatorNode(Node):
         est = self.estimator
         if est is None or not math.isfinite(est.data_time):
             return
-        self._published_stamp, self._published_at = est.data_time, time.monotonic()
+        self._published_inputs, self._published_at = (est, est.inputs_taken), time.monotonic()
         start = time.perf_counter()
         estimates = est.update()
         cost = time.perf_counter() - start

@@ -186,6 +186,7 @@ class PhysicsEstimator:
         self._joint_qd: list[np.ndarray | None] = []
         self.time = 0.0                 # model time
         self.data_time = -math.inf      # latest stamp of any accepted input
+        self.inputs_taken = 0           # accepted inputs: new ones can share the latest stamp
         self.steps = 0                  # physics steps taken, for cost accounting
         self._robot_body = np.zeros(m.nbody, dtype=bool)
         self._robot_body[[m.body(n).id for n in w.robot_body_names]] = True
@@ -227,7 +228,7 @@ class PhysicsEstimator:
         drop = bisect.bisect_left(self._joint_t, horizon) - 1  # keep one sample before horizon
         if drop > 0:
             del self._joint_t[:drop], self._joint_q[:drop], self._joint_qd[:drop]
-        self.data_time = max(self.data_time, stamp)
+        self._taken(stamp)
         return True
 
     def add_measurement(self, stamp: float, name: str, pos=None, quat=None,
@@ -246,7 +247,7 @@ class PhysicsEstimator:
             if stamp > track.last_valid_time:
                 track.lost_flag = True
             track.last_frame_time = stamp
-            self.data_time = max(self.data_time, stamp)
+            self._taken(stamp)
             return True
         pos, quat = _checked_pose(name, pos, quat, self.config.quaternion_tolerance)
         if stamp == track.last_valid_time:
@@ -260,8 +261,12 @@ class PhysicsEstimator:
             track.history.popleft()
         track.last_valid_time = track.last_frame_time = stamp
         track.lost_flag = False
-        self.data_time = max(self.data_time, stamp)
+        self._taken(stamp)
         return True
+
+    def _taken(self, stamp: float) -> None:
+        self.data_time = max(self.data_time, stamp)
+        self.inputs_taken += 1
 
     def set_held_attached(self, attached: bool) -> None:
         """Whether the pump holds the held object. Detached, it no longer collides in the

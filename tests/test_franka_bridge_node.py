@@ -158,13 +158,13 @@ class Graph:
         self.pub_trajectory.publish(msg)
 
 
-def plan(n=5, dt=0.1):
+def plan(n=5, dt=0.25):
     """A slow motion of joint 1 from HOME with feed-forward FF (+ gravity, as a producer whose
-    torques include it)."""
+    torques include it). A second long at least: a plan that has ended on arrival is stale."""
     points = []
     for i in range(n):
         q = HOME.copy()
-        q[0] += 0.02 * i
+        q[0] += 0.2 * i * dt
         qd = np.zeros(7)
         qd[0] = 0.2
         points.append((i * dt, q, qd, FF + model_gravity(q)))
@@ -172,11 +172,11 @@ def plan(n=5, dt=0.1):
 
 
 def start_bridge(graph, **overrides):
-    # Plan age and lead bounds wide enough for this process's executor under CI load: the
-    # bridge reckons the robot's time from when joint states arrive (the bounds themselves are
-    # unit-tested in test_franka_bridge_commands.py).
+    # Plan age and lead bounds wide enough for this process's executor under CI load (plans
+    # were seen arriving 0.6 s after they were sent; the bounds themselves are unit-tested in
+    # test_franka_bridge_commands.py).
     settings = {"joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
-                "commands.max_plan_age": 0.5, "commands.max_future": 0.5,
+                "commands.max_plan_age": 2.0, "commands.max_future": 0.5,
                 "commands.state_timeout": 0.5,
                 "pose_topics.bodies": list(BODIES), "safety.force_limit": 20.0,
                 "pump.held_object": "passata", **overrides}
@@ -258,7 +258,7 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
     beyond_torque = [(t, q, qd, tau + extra) for t, q, qd, tau in points]
     now = from_time(ours.wait("/joint_states").header.stamp)
     for count, (bad, stamp) in enumerate(((nan, None), (beyond_joint, None),
-                                          (beyond_torque, None), (points, now - 2.0)), 2):
+                                          (beyond_torque, None), (points, now - 10.0)), 2):
         ours.send(bad, stamp=stamp)
         stop = wait_trajectories(graph, franka, count, f"the stop for refusal {count - 1}")
         assert list(stop.joint_names) == FR3 and is_stop(stop), stop
@@ -281,6 +281,9 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
     graph.wait_for(lambda: bridge.rejected.get("force_stop") == 1, 10.0, "the refusal")
     graph.wait_for(lambda: len(franka.trajectories) > count, 10.0, "a stop")
     assert all(is_stop(m) for m in franka.trajectories[count - 1:])
+    # Cleared only once the bridge reads the force back down: a 25 N reading still queued
+    # behind the clear would rightly latch it again.
+    graph.wait_for(lambda: bridge._force < 1.0, 10.0, "the force back down")
     graph.call(bridge.create_client(Trigger, "/franka_bridge/clear_fault"), Trigger.Request())
     ours.wait("/robot_status", lambda m: m.mode != RobotStatus.MODE_FORCE_STOP)
     count = len(franka.trajectories)

@@ -46,6 +46,7 @@ from packitin_franka_bridge.commands import (
     GravityModel,
     JointNameMap,
     Limits,
+    RobotClock,
     arm_state,
     check_command,
     describe,
@@ -215,8 +216,8 @@ class FrankaBridgeNode(Node):
                                 part_sensor=bool(prm["part_present_topic"]),
                                 min_vacuum=float(prm["min_vacuum"]))
         self._arm = None                  # latest ArmState, our order
-        self._arm_stamp = 0.0             # its stamp (the robot's clock)
         self._arm_received = -math.inf    # when it came (the node's clock)
+        self.robot_clock = RobotClock()
         self._force = 0.0
         self.force_stop = ""              # why, while latched
         self._stop_q: np.ndarray | None = None  # held by the latest stop, until a good plan
@@ -343,10 +344,10 @@ class FrankaBridgeNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _robot_now(self) -> float:
-        """The robot's clock now: the latest joint state's stamp plus the time since."""
-        if self._arm_stamp <= 0:
-            return self._now()
-        return self._arm_stamp + max(0.0, self._now() - self._arm_received)
+        """The robot's clock now, reckoned from the least delayed recent joint state."""
+        now = self._now()
+        robot = self.robot_clock.now(now)
+        return now if robot is None else robot
 
     def _state_age(self) -> float:
         return self._now() - self._arm_received
@@ -362,7 +363,9 @@ class FrankaBridgeNode(Node):
         except BAD_INPUT as error:
             self._drop("joint_state", f"malformed joint state: {error}")
             return
-        self._arm, self._arm_stamp, self._arm_received = arm, stamp, self._now()
+        self._arm, self._arm_received = arm, self._now()
+        if stamp > 0:  # an unstamped state says nothing of the robot's clock
+            self.robot_clock.add(stamp, self._arm_received)
         out = self._joint_msg
         out.header.stamp = msg.header.stamp
         out.position, out.velocity = arm.q.tolist(), arm.qd.tolist()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -28,6 +29,38 @@ class BridgeInputError(ValueError):
     def __init__(self, reason: str, message: str):
         super().__init__(message)
         self.reason = reason
+
+
+class RobotClock:
+    """The robot's clock, read on ours from its joint states' stamps.
+
+    A state's stamp minus when it came is the robot's clock minus ours, less that state's
+    delivery delay. The largest of those over the last `window` s is the least delayed state's,
+    so robot time = our time + that offset: one late state (an executor busy elsewhere) does not
+    pull the reckoning back, as "latest stamp + time since it came" did, and good plans stamped
+    from it are not refused as future or stale. A stamp earlier than the last (a restarted
+    robot) starts the reckoning afresh."""
+
+    def __init__(self, window: float = 1.0):
+        self.window = float(window)
+        self._offsets: deque = deque()  # (received, offset), offsets strictly decreasing
+        self._last_stamp = -math.inf
+
+    def add(self, stamp: float, received: float) -> None:
+        """A joint state stamped `stamp` (robot clock) that came at `received` (ours)."""
+        if stamp < self._last_stamp:
+            self._offsets.clear()
+        self._last_stamp = stamp
+        offset = stamp - received
+        while self._offsets and self._offsets[-1][1] <= offset:
+            self._offsets.pop()  # a newer, less delayed state supersedes it
+        self._offsets.append((received, offset))
+        while self._offsets[0][0] < received - self.window:
+            self._offsets.popleft()
+
+    def now(self, ours: float) -> float | None:
+        """The robot's time at our time `ours`; None before any state."""
+        return ours + self._offsets[0][1] if self._offsets else None
 
 
 class JointNameMap:

@@ -15,6 +15,7 @@ from packitin_franka_bridge.commands import (
     GravityModel,
     JointNameMap,
     Limits,
+    RobotClock,
     arm_state,
     check_command,
     describe,
@@ -180,3 +181,19 @@ def test_limits_are_validated():
         Limits(lower=np.zeros(6))
     with pytest.raises(ValueError):
         Limits(torque=-np.ones(7))
+
+
+def test_the_robot_clock_follows_the_least_delayed_state_and_a_restart():
+    clock = RobotClock(window=1.0)
+    assert clock.now(5.0) is None
+    # The robot's clock runs 100 s ahead of ours; states come 1-5 ms late, then two come
+    # together after a stall of the receiving executor.
+    for i, received in enumerate([0.002, 0.101, 0.205, 0.7, 0.7]):
+        clock.add(100.0 + 0.1 * i, received)
+    assert clock.now(0.75) == pytest.approx(100.749)  # the 1 ms state's offset, not 0.4 s back
+    # Past the window the least delayed state left in it counts.
+    clock.add(101.5, 1.503)
+    assert clock.now(1.6) == pytest.approx(101.597)
+    # A stamp before the last: the robot restarted, its clock starts afresh.
+    clock.add(3.0, 1.7)
+    assert clock.now(1.8) == pytest.approx(3.1)

@@ -10,11 +10,14 @@ line. Usage:
 
   mpc_trials.py [--seeds 0-3,7 | --scenes N] [--jobs 2] [--time-limit 20] [--held-mode rigid]
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
-                [--cycle 0.04]
+                [--cycle 0.04] [--replans 1]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
 cycle after its state): 0.04 s by default; the graph in lockstep gives about 0.02 s, in real
 time on two cores about 0.14 s.
+
+--replans N: after an INSERT stalls, plan the placement again from where the objects are now
+and go for that goal instead (at most N times a scene; the graph does not do this).
 """
 
 from __future__ import annotations
@@ -104,35 +107,46 @@ def run_scene(job: dict) -> dict:
     scene = generate_scene(seed)
     with PlacementPlanner(scene, planner_settings(job["planner_set"])) as planner:
         placement = planner.plan(seed=job["plan_seed"])
-    pack, G = placement.pack_pos, list(placement.collision_objects)
-    world = World(scene, WorldOptions(held_mode=job["held_mode"]))
-    limit = job["force_limit"] if job["force_limit"] > 0 else math.inf
-    emulator = Emulator(world, ControllerConfig(force_limit=limit))
-    weights = load_weights(job["weights"]) if job["weights"] else None
-    mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"]), weights)
-    if job["no_yaw"]:
-        mpc.set_goal(pack, G)
-    else:
-        mpc.set_goal(pack, G, placement.pack_quat)
-    trace = []
+        pack, G = placement.pack_pos, list(placement.collision_objects)
+        world = World(scene, WorldOptions(held_mode=job["held_mode"]))
+        limit = job["force_limit"] if job["force_limit"] > 0 else math.inf
+        emulator = Emulator(world, ControllerConfig(force_limit=limit))
+        weights = load_weights(job["weights"]) if job["weights"] else None
+        mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"]), weights)
 
-    def on_cycle(plan, e):
-        if job["trace"]:
-            trace.append({"t": round(e.time, 3), "stage": plan.stage,
-                          "held": np.round(plan.held_position, 4).tolist(),
-                          "force": np.round(e.external_force, 2).tolist(),
-                          "cost": round(float(plan.stats.cost), 3),
-                          "yaw_err": round(yaw_error(mpc.task, world), 3),
-                          "q": np.round(world.arm_state()[0], 3).tolist(),
-                          "alpha": plan.stats.step_size,
-                          "reg": float(plan.stats.regularization),
-                          "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
-                                      for n in G}})
+        def set_goal(placement):
+            mpc.set_goal(placement.pack_pos, list(placement.collision_objects),
+                         None if job["no_yaw"] else placement.pack_quat)
 
-    loop = ClosedLoop(emulator, mpc, cycle=job["cycle"])
-    result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
-    held = mpc.held_position(mpc.full_state(loop.measure()))
-    mpc.optimizer.close()
+        set_goal(placement)
+        trace = []
+        replans = []  # (time, pack, G) of each new placement planned after a stall
+
+        def on_cycle(plan, e):
+            nonlocal pack, G
+            if len(replans) < job["replans"] and mpc.task.retries > 0:
+                # The INSERT stalled: plan again from where the objects are now.
+                poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
+                again = planner.plan(poses, seed=job["plan_seed"] + len(replans) + 1)
+                set_goal(again)
+                pack, G = again.pack_pos, list(again.collision_objects)
+                replans.append((round(e.time, 3), np.round(pack, 4).tolist(), G))
+            if job["trace"]:
+                trace.append({"t": round(e.time, 3), "stage": plan.stage,
+                              "held": np.round(plan.held_position, 4).tolist(),
+                              "force": np.round(e.external_force, 2).tolist(),
+                              "cost": round(float(plan.stats.cost), 3),
+                              "yaw_err": round(yaw_error(mpc.task, world), 3),
+                              "q": np.round(world.arm_state()[0], 3).tolist(),
+                              "alpha": plan.stats.step_size,
+                              "reg": float(plan.stats.regularization),
+                              "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
+                                          for n in G}})
+
+        loop = ClosedLoop(emulator, mpc, cycle=job["cycle"])
+        result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
+        held = mpc.held_position(mpc.full_state(loop.measure()))
+        mpc.optimizer.close()
     out = {"seed": seed, "outcome": result.outcome, "stage": result.stage,
            "time_to_base": None if result.reached_fine_tune_at is None
            else round(result.reached_fine_tune_at, 3),
@@ -141,7 +155,7 @@ def run_scene(job: dict) -> dict:
            "final_distance": round(result.final_distance, 4),
            "height_above_pack": round(float(held[2] - pack[2]), 4),
            "pack": np.round(pack, 4).tolist(), "G": G, "cycles": result.cycles,
-           "retries": mpc.task.retries,
+           "retries": mpc.task.retries, "replans": replans,
            "iteration_ms": round(result.mean_iteration_time * 1e3, 1),
            "wall_s": round(time.perf_counter() - wall, 1)}
     if job["trace"]:
@@ -157,7 +171,8 @@ def line(r: dict) -> str:
             f"max F {r['max_ee_force']:6.1f} N  mean F {r['mean_ee_force']:5.2f} N  "
             f"dist {100 * r['final_distance']:5.1f} cm  dz {100 * r['height_above_pack']:5.1f} "
             f"cm  |G| {len(r['G'])}  retries {r['retries']}  {r['iteration_ms']:.0f} ms/it  "
-            f"({r['wall_s']:.0f} s)")
+            f"({r['wall_s']:.0f} s)"
+            + "".join(f"\n    replanned at {t:.2f} s: pack {p}, G {g}" for t, p, g in r["replans"]))
 
 
 def main() -> None:
@@ -183,6 +198,9 @@ def main() -> None:
     parser.add_argument("--trace", default="", help="write per-cycle traces to this folder")
     parser.add_argument("--no-yaw", action="store_true",
                         help="goal without the planner's yaw (position only)")
+    parser.add_argument("--replans", type=int, default=0,
+                        help="placements planned again from the current scene after an INSERT "
+                             "stalls, at most this many per scene")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(args.scenes))
     if not seeds or args.jobs < 1 or not 0.001 <= args.cycle <= 1.0:
@@ -193,7 +211,8 @@ def main() -> None:
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
-                 trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle)
+                 trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
+                 replans=args.replans)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -231,7 +250,7 @@ def main() -> None:
                "max_ee_force": round(max(r["max_ee_force"] for r in results), 2),
                "overrides": args.set, "planner_overrides": args.planner_set,
                "weights": args.weights or "default",
-               "goal_yaw": not args.no_yaw,
+               "goal_yaw": not args.no_yaw, "replans": args.replans,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

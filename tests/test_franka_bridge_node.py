@@ -174,10 +174,11 @@ def plan(n=5, dt=0.25):
 def start_bridge(graph, **overrides):
     # Plan age and lead bounds wide enough for this process's executor under CI load (plans
     # were seen arriving 0.6 s after they were sent; the bounds themselves are unit-tested in
-    # test_franka_bridge_commands.py).
+    # test_franka_bridge_commands.py), and a command timeout longer than the 1 s plans, so that
+    # only the test that waits for it sees its stop.
     settings = {"joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
                 "commands.max_plan_age": 2.0, "commands.max_future": 0.5,
-                "commands.state_timeout": 0.5,
+                "commands.state_timeout": 0.5, "commands.timeout": 2.0,
                 "pose_topics.bodies": list(BODIES), "safety.force_limit": 20.0,
                 "pump.held_object": "passata", **overrides}
     return graph.add(FrankaBridgeNode(context=graph.context, parameter_overrides=[

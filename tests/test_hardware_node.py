@@ -157,6 +157,25 @@ def test_pause_and_step(hardware):
     probe.wait("/clock", lambda m: m.clock.sec + m.clock.nanosec * 1e-9 > t1 + 0.1)
 
 
+def test_after_a_stall_realtime_goes_on_at_real_time_without_racing_to_catch_up(hardware):
+    """A busy host stalls the physics loop (here: its lock held for 1 s); time then goes on at
+    the speed factor, never faster, so that plans computed meanwhile are not left stale. (At a
+    quarter of real time, which this process keeps up with: flat out it runs at ~0.65x.)"""
+    node, probe = hardware
+    assert probe.call(SetSpeedFactor, "/hardware/set_speed_factor",
+                      SetSpeedFactor.Request(speed_factor=0.25)).success
+    time.sleep(0.3)
+    with node._lock:
+        time.sleep(1.0)
+        before = node.emulator.time
+    time.sleep(0.4)
+    with node._lock:
+        advanced = node.emulator.time - before
+    # Paced: 0.4 s x 0.25 plus at most the 0.05 s of lag it may catch up (x 0.25) = 0.11 s;
+    # racing to catch up the stall's 0.25 s, it ran flat out (~0.26 s here).
+    assert advanced < 0.16, f"{advanced:.3f} s of sim time in 0.4 s of wall time after a stall"
+
+
 def test_reset_to_another_scene_and_refusal_of_a_bad_file(hardware, tmp_path):
     node, probe = hardware
     # Generating a scene settles its objects in MuJoCo: 3 s alone, 5 s beside the physics

@@ -61,6 +61,9 @@ from packitin_sim.world import Mismatch, SuctionLimits, World, WorldOptions
 WORLD_FRAME = "world"
 
 
+# s (wall clock) the realtime pacing may fall behind and still catch up
+MAX_REALTIME_LAG = 0.05
+
 class HardwareNode(Node):
     def __init__(self, **kwargs):
         super().__init__("hardware", **kwargs)
@@ -272,6 +275,12 @@ class HardwareNode(Node):
                 ahead = (emulator.time - sim_start) / speed - (now - wall_start)
                 if ahead > 0.002:
                     time.sleep(ahead)
+                elif ahead < -MAX_REALTIME_LAG:
+                    # Fallen behind (a busy host): go on from here at speed_factor rather than
+                    # race to catch up, as a real robot's time would. Caught up at full speed,
+                    # 2 s of sim time once passed in 1 s of wall time, and plans computed
+                    # meanwhile arrived seconds stale.
+                    wall_start, sim_start = now, emulator.time
 
     def _publish_due(self, t: float) -> None:
         r = self.rates

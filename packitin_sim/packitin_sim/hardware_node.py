@@ -64,6 +64,7 @@ WORLD_FRAME = "world"
 # s (wall clock) the realtime pacing may fall behind and still catch up
 MAX_REALTIME_LAG = 0.05
 
+
 class HardwareNode(Node):
     def __init__(self, **kwargs):
         super().__init__("hardware", **kwargs)

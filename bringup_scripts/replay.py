@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -183,7 +184,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="with --offline: write the run's renders and MP4 into DIR")
     parser.add_argument("--hold", type=float, default=0.0,
                         help="seconds to keep publishing latched topics after playback")
+    parser.add_argument("--delay", type=float, default=0.5,
+                        help="seconds to wait before playing, for subscribers to match (as "
+                             "ros2 bag play --delay); a busy host may need more")
     args = parser.parse_args(argv)
+    if not (math.isfinite(args.delay) and args.delay >= 0):
+        print(f"replay.py: --delay must be a finite number >= 0, got {args.delay}",
+              file=sys.stderr)
+        return 2
 
     if args.offline:
         print_summary(summary(args.bag))
@@ -216,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     spinner.start()
     stop = lambda: not rclpy.ok()  # noqa: E731
     try:
-        time.sleep(0.5)  # let subscribers match before the first message goes out
+        time.sleep(args.delay)  # let subscribers match before the first message goes out
         while True:
             player.play_once(stop)
             if not args.loop or stop():

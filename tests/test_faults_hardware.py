@@ -144,10 +144,13 @@ def test_the_mocap_blackout_switch_invalidates_every_body_until_switched_off(har
     watch.set_blackout(True)
     t_on = watch.wait_sim(0.05)
     poses = [(b.pose.position.x, b.pose.position.y) for b in node._mocap_msg.bodies]
-    t_off = watch.wait_sim(0.5)
-    dark = [valid for t, valid in list(watch.frames) if t_on < t <= t_off]
-    # 60 frames in 0.5 s of sim time; best effort, a loaded host delivered 12 of them.
-    assert len(dark) >= 5 and not any(any(valid) for valid in dark)
+    watch.wait_sim(0.5)
+    # 60 frames in 0.5 s of sim time, on a best-effort topic: loaded hosts delivered 4 and 12
+    # of them, so wait for 5 rather than for a time.
+    watch.local.wait_for(lambda: sum(t > t_on for t, _ in list(watch.frames)) >= 5, 30.0,
+                         "5 frames of the blackout")
+    dark = [valid for t, valid in list(watch.frames) if t > t_on]
+    assert not any(any(valid) for valid in dark)
     # The poses stay the last reported ones, as a lost body's do.
     assert [(b.pose.position.x, b.pose.position.y) for b in node._mocap_msg.bodies] == poses
     watch.set_blackout(False)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import signal
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -216,7 +217,10 @@ def test_replay_republishes_with_latched_topics_transient_local(process_graph, t
     node.create_subscription(String, "/chatter", lambda m: received.append(m.data), 10)
     node.create_subscription(Clock, "/clock", lambda m: clocks.append(m.clock.sec), 10)
     start = time.monotonic()
-    proc = process_graph.start_python("replay", REPLAY, str(bag), "--clock", "--hold", "20")
+    # --delay 5: a busy host took more than the default 0.5 s to match the listener (every
+    # /chatter message was published before it had).
+    proc = process_graph.start_python("replay", REPLAY, str(bag), "--clock", "--hold", "20",
+                                      "--delay", "5")
     graph.wait_for(lambda: node.count_publishers("/scene") >= 1, 30.0, "replay's publishers")
     # Subscribe to the latched topic only now, after the replay started: transient_local
     # durability must still deliver the scene published at the bag's first instant.
@@ -229,6 +233,14 @@ def test_replay_republishes_with_latched_topics_transient_local(process_graph, t
     assert time.monotonic() - start >= 1.0, "original timing (1 s before the first chatter)"
     assert clocks and set(clocks) <= {1_700_000_000, 1_700_000_001, 1_700_000_002}
     assert proc.poll() is None
+
+
+@pytest.mark.parametrize("delay", ["-1", "nan"])
+def test_replay_refuses_a_bad_delay_with_one_line(tmp_path, delay):
+    done = subprocess.run([sys.executable, str(REPLAY), str(tmp_path / "bag"), "--delay", delay],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0
+    assert done.stderr.strip().count("\n") == 0 and "--delay" in done.stderr, done.stderr
 
 
 @pytest.mark.parametrize("rate", [0.0, -1.0])

@@ -137,19 +137,16 @@ class Graph:
         return self.latest[topic]
 
     def send(self, points, names=OURS, stamp=None):
-        """A plan stamped with the robot's time as the bridge reckons it (`robot_clock`), or
-        else with the latest joint state's time, as the MPC stamps them. (Under CI load this
-        side's latest joint state lagged the robot's by 0.4-0.65 s, two executor hops away,
-        which the bridge rightly refused as stale; stamped with the wall clock, plans led the
-        bridge's reckoning by its own receive lag and were refused as future.)"""
+        """A plan stamped `stamp`, by default with the robot's time as the bridge reckons it
+        (`robot_clock`, set by the test). (Under CI load this side's latest joint state lagged
+        the robot's by 0.4-0.65 s, two executor hops away, which the bridge rightly refused as
+        stale; stamped with the wall clock, plans led the bridge's reckoning by its own receive
+        lag and were refused as future.)"""
+        assert stamp is not None or self.robot_clock is not None, "set robot_clock first"
         self.graph.wait_for(lambda: self.pub_trajectory.get_subscription_count() > 0, 10.0,
                             "the bridge to subscribe to /joint_trajectory")
         msg = JointTrajectory(joint_names=list(names))
-        if stamp is None:
-            msg.header.stamp = to_time(self.robot_clock()) if self.robot_clock \
-                else self.wait("/joint_states").header.stamp
-        else:
-            msg.header.stamp = to_time(stamp)
+        msg.header.stamp = to_time(self.robot_clock() if stamp is None else stamp)
         for t, q, qd, tau in points:
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(v) for v in q], velocities=[float(v) for v in qd],

@@ -302,8 +302,8 @@ class EstimatorNode(Node):
     def _on_wall_timer(self) -> None:
         est = self.estimator
         # Only while /clock stands still (unchanged since the last wall tick): a slow
-        # simulator's moving clock keeps the sim-time timer publishing (doubling its work there
-        # is the suspect in two CI runs where a loaded graph's estimates fell 0.3-0.6 s behind).
+        # simulator's moving clock keeps the sim-time timer publishing, and publishing here too
+        # whenever that timer is late would double the work exactly when the host is busy.
         clock = self.get_clock().now().nanoseconds
         still, self._clock_at_wall_tick = clock == self._clock_at_wall_tick, clock
         # New inputs, not a newer stamp: a stamp's frame can come after its joint state.

@@ -536,7 +536,9 @@ def main(argv: list[str] | None = None) -> int:
     import signal
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
+
+    from packitin_sim.ros_util import spin_until_shutdown
 
     custom = {"code_version": code_version(), **parse_custom(args.custom)}
     bag = BagRecorder(args.out, custom_data=custom)
@@ -549,9 +551,7 @@ def main(argv: list[str] | None = None) -> int:
     RecorderNode(node, bag, topics=args.topics, flush_period=args.flush_period)
     node.get_logger().info(f"recording into {args.out}")
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(executor)
     finally:
         bag.close()
         counts = bag.counts()

@@ -84,3 +84,5 @@ def test_ctrl_c_stops_the_bringup_script(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     logs = sorted(p.stem for p in (tmp_path / "logs").glob("*.log"))
     assert logs == ["estimator", "hardware", "mpc", "planner"]
+    for log in (tmp_path / "logs").glob("*.log"):  # every node ended cleanly, not in a crash
+        assert "Traceback" not in log.read_text(), f"{log.name}:\n{log.read_text()[-2000:]}"

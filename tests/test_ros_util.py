@@ -1,5 +1,5 @@
-"""packitin_sim.ros_util.LatchedSubscription on real DDS: it makes its reader again while
-nothing has arrived, and is a plain subscription once a message has."""
+"""packitin_sim.ros_util on real DDS: LatchedSubscription makes its reader again while nothing
+has arrived, and is a plain subscription once a message has; run_node ends cleanly on Ctrl-C."""
 
 from __future__ import annotations
 
@@ -43,3 +43,76 @@ def test_a_sample_latched_before_the_subscription_arrives_without_a_resubscripti
                               received.append, retry_period=30.0)
     graph.wait_for(lambda: received, 20.0, "the latched message")
     assert [m.data for m in received] == ["already there"] and sub.resubscriptions == 0
+
+
+# A node built by run_node that takes a flood of joint states, and the flood's publisher.
+_FLOODED_NODE = """
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from packitin_sim.ros_util import run_node
+
+class Flooded(Node):
+    def __init__(self):
+        super().__init__("flooded")
+        self.create_subscription(JointState, "/flood", self._on_state, 100)
+        self.taken = 0
+
+    def _on_state(self, msg):
+        self.taken += 1
+        if self.taken == 1:
+            print("taking", flush=True)
+
+run_node(Flooded, "flooded")
+print("exited", flush=True)
+"""
+_FLOOD = """
+import time
+import rclpy
+from sensor_msgs.msg import JointState
+rclpy.init()
+node = rclpy.create_node("flood")
+publisher = node.create_publisher(JointState, "/flood", 100)
+msg = JointState(name=[f"j{i}" for i in range(7)], position=[0.1] * 7, velocity=[0.0] * 7)
+try:
+    while rclpy.ok():
+        for _ in range(20):
+            publisher.publish(msg)
+        time.sleep(0.001)
+except (KeyboardInterrupt, Exception):
+    pass
+"""
+
+
+def test_ctrl_c_under_a_flood_of_messages_ends_a_node_cleanly():
+    """Ctrl-C shuts rclpy's context down under a spinning executor; the wait set or a message
+    conversion that meets it raises RuntimeError instead of KeyboardInterrupt (seen in 2 of 12
+    interrupts before spin_until_shutdown took it for the shutdown it is). Each interrupt must
+    end the node with exit code 0 and no traceback."""
+    import signal
+    import subprocess
+    import sys
+
+    from ros_isolation import isolated_ros_env
+
+    env = isolated_ros_env()
+    flood = subprocess.Popen([sys.executable, "-c", _FLOOD], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        for attempt in range(6):
+            node = subprocess.Popen([sys.executable, "-c", _FLOODED_NODE], env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            try:
+                assert node.stdout.readline().strip() == "taking", "no message reached the node"
+                time.sleep(0.2 * attempt)  # interrupt at different moments of the flood
+                node.send_signal(signal.SIGINT)
+                output, _ = node.communicate(timeout=30)
+            finally:
+                if node.poll() is None:
+                    node.kill()
+            assert node.returncode == 0, output[-2000:]
+            assert "Traceback" not in output, output[-2000:]
+            # (rclpy may warn at exit of a handler coroutine the interrupt left unawaited.)
+            assert "exited" in output.splitlines(), output[-2000:]
+    finally:
+        flood.kill()
+        flood.wait()

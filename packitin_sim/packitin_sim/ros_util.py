@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -175,6 +176,28 @@ def release_freed_memory() -> None:
         _malloc_trim(0)
 
 
+def spin_until_shutdown(executor) -> None:
+    """executor.spin() until Ctrl-C or the shutdown of its context.
+
+    Ctrl-C shuts the context down under a running spin: a wait set built on it, or a take whose
+    message conversion meets the KeyboardInterrupt, then raises RuntimeError (rclpy's RCLError
+    is one) instead of the interrupt. That is a shutdown; with the context still up (the
+    signal handler shuts it down from its own thread, possibly just after) it is a fault.
+    """
+    from rclpy.executors import ExternalShutdownException
+
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RuntimeError:
+        deadline = time.monotonic() + 0.5
+        while executor.context.ok():
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> None:
     """The main() of every PackItIn node: init, spin until Ctrl-C or shutdown, clean up.
 
@@ -196,8 +219,8 @@ def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> Non
         executor = (MultiThreadedExecutor(num_threads=executor_threads) if executor_threads > 1
                     else SingleThreadedExecutor())
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin_until_shutdown(executor)
+    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C while the node was built
         pass
     except (ValueError, OSError, ParameterException) as error:
         print(f"packitin {label}: {error}")

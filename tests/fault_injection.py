@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections import deque
+from pathlib import Path
 
 import graph
 import numpy as np
@@ -29,8 +30,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, RobotStatus, TaskStatus
-from packitin_msgs.srv import PlanPlacement
+from packitin_msgs.srv import PlanPlacement, ResetScene
 from packitin_sim.ros_util import LATCHED, ThreadSafeActionClient, from_time
+from packitin_sim.scene import generate_scene
 
 from conftest import ProcessGraph
 
@@ -55,8 +57,9 @@ GOAL_DONE = {GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_ABORTED,
 class Watch:
     """The test's node in the graph's domain: records what the nodes publish, sends goals."""
 
-    def __init__(self, local):
+    def __init__(self, local, scene_file: Path):
         self.local = local
+        self.scene_file = scene_file  # the module's scene, saved at the first reset_scene
         self.node = local.create_node("fault_watch")
         self._lock = threading.Lock()
         self.joints: deque = deque(maxlen=20000)   # (stamp, q, qd, effort)
@@ -76,6 +79,7 @@ class Watch:
         n.create_subscription(TaskStatus, "/mpc/status", lambda m: self.task.append(m), LATCHED)
         self.planner = n.create_client(PlanPlacement, "/plan_placement")
         self.blackout = n.create_client(SetBool, "/hardware/mocap_blackout")
+        self.reset = n.create_client(ResetScene, "/hardware/reset")
         self.action = ThreadSafeActionClient(n, PackObject, "/pack_object")
 
     # ---- recording ---------------------------------------------------------------------------
@@ -125,6 +129,22 @@ class Watch:
     def plan(self, timeout: float = 60.0, **fields) -> PlanPlacement.Response:
         fields = {"num_samples": 16, "settle_steps": 16, "seed": 1, **fields}
         return self.local.call(self.planner, PlanPlacement.Request(**fields), timeout)
+
+    def reset_scene(self, settle: float = 0.5, timeout: float = 60.0) -> float:
+        """The hardware back at the module's scene (robot at home, the held object in the
+        gripper): a run that packed leaves the held object on the base, where the next goal
+        would succeed before its first plans. Returns the sim time once the estimator has
+        published `settle` s of the new scene."""
+        if not self.scene_file.exists():  # generating takes seconds: 4x that in the hardware
+            generate_scene(SCENE_SEED).save(self.scene_file)
+        request = ResetScene.Request(scene_file=str(self.scene_file))
+        response = self.local.call(self.reset, request, timeout)
+        assert response.success, response.message
+        settled = self.sim_time + settle
+        self.local.wait_for(
+            lambda: sum(stamp > settled for stamp, _ in list(self.estimates)) >= 3, timeout,
+            "estimates of the reset scene")
+        return self.sim_time
 
     def send_goal(self, plan: PlanPlacement.Response, time_limit: float,
                   timeout: float = 90.0):
@@ -179,7 +199,7 @@ class FaultGraph:
         try:
             graph.start_processes(self.graph.processes, self.overrides)
             graph.wait_until_up(self.graph.local.context, timeout=180.0)
-            self.watch = Watch(self.graph.local)
+            self.watch = Watch(self.graph.local, Path(log_dir) / "scene.json")
             self.local = self.graph.local
             self.local.wait_for(lambda: self.watch.joints and self.watch.estimates, 60.0,
                                 "joint states and estimates at the watcher")

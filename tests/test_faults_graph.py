@@ -1,7 +1,8 @@
 """Faults injected into the running graph (every node its own process, real DDS): nodes killed
 mid-run and restarted, a mocap blackout, an MPC cycle that overruns, the recorder killed.
 
-One graph serves the module; each test starts a /pack_object run, injects its fault at INSERT
+One graph serves the module; each test resets the scene (a packed run would leave the held
+object on the base), starts a /pack_object run, injects its fault at INSERT
 (or, as the MPC does not reliably get there on generated scenes, a fixed sim time into the
 run) and asserts what the other nodes do. None depends on the packing succeeding.
 """
@@ -53,8 +54,10 @@ def g(faults):
 
 
 def start_run(g, time_limit: float):
-    """Plan, send the goal and wait for its first plan; (goal handle, sim time of the goal)."""
+    """Reset the scene, plan, send the goal and wait for its first plans; (goal handle, sim
+    time of the goal)."""
     w = g.watch
+    w.reset_scene()
     plan = w.plan()
     assert plan.success, plan.message
     t0 = w.sim_time

@@ -57,7 +57,7 @@ GOAL_DONE = {GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_ABORTED,
 class Watch:
     """The test's node in the graph's domain: records what the nodes publish, sends goals."""
 
-    def __init__(self, local, scene_file: Path):
+    def __init__(self, local, scene_file: Path | None = None):
         self.local = local
         self.scene_file = scene_file  # the module's scene, saved at the first reset_scene
         self.node = local.create_node("fault_watch")
@@ -135,6 +135,7 @@ class Watch:
         gripper): a run that packed leaves the held object on the base, where the next goal
         would succeed before its first plans. Returns the sim time once the estimator has
         published `settle` s of the new scene."""
+        assert self.scene_file is not None, "a watch made without a scene file cannot reset"
         if not self.scene_file.exists():  # generating takes seconds: 4x that in the hardware
             generate_scene(SCENE_SEED).save(self.scene_file)
         request = ResetScene.Request(scene_file=str(self.scene_file))

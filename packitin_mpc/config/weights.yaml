@@ -33,11 +33,9 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # - yaw, added: the planner's pose has a yaw and G is what collides at that yaw, but the paper's
 #   residuals leave the held object's yaw free; on generated scenes the carton arrived at the
 #   HOME yaw, up to 90 degrees off (a 63 x 90 mm footprint turned), onto other objects.
-# - INSERT ee_force 0.1 / 0.1 instead of 1 / 1: the MPC's model keeps the container's objects
-#   level (slide joints), so it predicts a box's edge under the carton holding firm, where the
-#   emulator's free box tips away; with the paper's weight the carton waited on the edge. In the
-#   ROS-free loop on seeds 0-99: 76 packed against 74, 5.2 s to the base against 7.4 s (seeds
-#   40-99), fewer peaks over 100 N (9 of 60 scenes against 17).
+# Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
+# of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
+# graph the same 23 of seeds 0-39 (README, Benchmarks) at twice the mean EE force.
 stages:
   PRE_PACK:
     pos_x: {w: 2.0, w_f: 100.0}
@@ -56,7 +54,7 @@ stages:
     pos_z: {w: 1.0, w_f: 200.0}
     upright: {w: 0.0, w_f: 0.0}
     yaw: {w: 0.1, w_f: 10.0}
-    ee_force: {w: 0.1, w_f: 0.1}
+    ee_force: {w: 1.0, w_f: 1.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02], w_f: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02]}
     obstacle_repulsion: {w: 1.0, w_f: 1.0}

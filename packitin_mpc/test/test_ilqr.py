@@ -143,14 +143,9 @@ def test_the_nominal_rollout_is_mujocos_rollout_step_for_step(free_space_world):
 
 
 def pressing_on_the_can(scene, options):
-    """The MPC of a scene whose tomato tin is in G, run until the carton presses on it. With
-    the paper's EE FORCE weight in INSERT (1, ten times the packaged one) its plans keep
-    pressing on the can instead of pushing past it within the horizon."""
+    """The MPC of a scene whose tomato tin is in G, run until the carton presses on it."""
     emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
-    weights = load_weights()
-    for stage_weights in (weights.stages["INSERT"].running, weights.stages["INSERT"].terminal):
-        stage_weights["ee_force"][:] = 1.0
-    mpc = PackingMPC(scene, options, weights)
+    mpc = PackingMPC(scene, options)
     mpc.set_goal(np.array([0.55, 0.0, 0.01 + 0.105 / 2]), ["tomato_can"])
 
     class Touched(Exception):

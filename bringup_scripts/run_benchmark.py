@@ -254,8 +254,13 @@ def summarise(results: list[dict], methods) -> dict:
         timed = [r for r in rows if r["outcome"] in ("success", "timeout")]
         metrics = {name: mean_std(r.get(name) for r in (timed if name == "execution_time"
                                                         else rows)) for name in METRICS}
+        replaced = [r for r in rows if r.get("new_placements", 0) > 0]
         summary[method] = {"success": len(ok), "trials": len(rows), "failures": failures,
-                           "metrics": metrics}
+                           "metrics": metrics,
+                           # trials whose MPC replaced the pack pose after a stall, and of
+                           # those the successes
+                           "new_placements": {"trials": len(replaced), "success": sum(
+                               r["outcome"] == "success" for r in replaced)}}
     return summary
 
 
@@ -283,6 +288,12 @@ def results_markdown(summary: dict, config: dict) -> str:
             f"{s['failures']['object_detached']} / {s['trials']} | "
             f"{_cell(m['execution_time'])} | {_cell(m['final_distance'], 100)} | "
             f"{_cell(m['mean_ee_force'], 1, 2)} |")
+    replaced = {method: s["new_placements"] for method, s in summary.items()
+                if s.get("new_placements", {}).get("trials")}
+    if replaced:
+        lines += ["", "New placements after a stalled INSERT (trials that used one, of them "
+                  "successful): " + ", ".join(f"{LABELS.get(m, m)} {n['trials']} ({n['success']})"
+                                              for m, n in replaced.items())]
     lines += ["", f"The paper ({source}):", "",
               "| Method | Success | Exec Time (s) | Dist (cm) | Force (N) |",
               "|---|---|---|---|---|"]

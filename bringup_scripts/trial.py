@@ -61,6 +61,8 @@ def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | Non
     overrides = {node: dict(values) for node, values in profiles[profile].items()}
     if method == "uninformed_physics":
         overrides.setdefault("mpc", {})["uninformed_physics"] = True
+    if method == "uninformed_pose":  # its new placements after a stall are random too
+        overrides.setdefault("mpc", {})["new_placements.strategy"] = "random"
     for node, values in (extra or {}).items():
         overrides.setdefault(node, {}).update(values)
     if lockstep:
@@ -87,7 +89,7 @@ class TrialResult:
     outcome: str                  # success, timeout, force_failure, object_detached, aborted, ...
     message: str
     execution_time: float         # s of sim time
-    final_distance: float         # m, held object to the pack pose at the end
+    final_distance: float         # m, held object to the pack pose at the end (the final one)
     mean_ee_force: float          # N
     m_pos: float | None
     m_rot: float | None
@@ -96,7 +98,10 @@ class TrialResult:
     collision_objects: list[str]
     planning_time: float          # s, wall
     wall_time: float              # s, the goal from send to result
-    pack_pose: list[float] = field(default_factory=list)  # x, y, z, qw, qx, qy, qz
+    pack_pose: list[float] = field(default_factory=list)  # x, y, z, qw, qx, qy, qz (planned)
+    new_placements: int = 0       # times the MPC replaced the pack pose after a stall ...
+    final_pack_pose: list[float] = field(default_factory=list)  # ... ending with this one
+    final_collision_objects: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -352,7 +357,8 @@ class TrialRunner:
             self.reset(seed)
         plan = plan or self.plan(method, seed)
         result, metrics, wall = self.pack(plan, time_limit, timeout, feedback)
-        p, o = plan.pack_pose.pose.position, plan.pack_pose.pose.orientation
+        pose = lambda s: [s.position.x, s.position.y, s.position.z,  # noqa: E731
+                          s.orientation.w, s.orientation.x, s.orientation.y, s.orientation.z]
         finite = lambda v: float(v) if math.isfinite(v) else None  # noqa: E731
         return TrialResult(
             seed=int(seed), method=method, outcome=OUTCOMES.get(result.outcome, "unknown"),
@@ -362,4 +368,6 @@ class TrialRunner:
             m_per=metrics["m_per"], plan_cost=float(plan.cost),
             collision_objects=list(plan.collision_objects),
             planning_time=float(plan.planning_time), wall_time=wall,
-            pack_pose=[p.x, p.y, p.z, o.w, o.x, o.y, o.z])
+            pack_pose=pose(plan.pack_pose.pose), new_placements=int(result.new_placements),
+            final_pack_pose=pose(result.pack_pose.pose),
+            final_collision_objects=list(result.collision_objects))

@@ -389,3 +389,49 @@ def test_goals_ending_differently_one_after_the_other_each_publish_their_outcome
     in_process_graph.wait_for(lambda: len(outcomes) >= 3, 10, "three final statuses")
     assert outcomes[-3:] == [TaskStatus.OUTCOME_TIMEOUT, TaskStatus.OUTCOME_SUCCESS,
                              TaskStatus.OUTCOME_TIMEOUT]
+
+
+# Below where the carton can stand (its centre would be 1.5 cm above the floor): the INSERT
+# stalls for sure, whatever the machine's speed.
+TOO_LOW = (0.5, -0.05, 0.01 + 0.015)
+
+
+def test_a_stalled_insert_gets_a_new_placement_from_the_planner(in_process_graph, tmp_path):
+    """new_placements.max 1: without a planner the stalled goal keeps its pose and times out;
+    with one, the MPC asks it after the stall, goes on to the new pose and succeeds there,
+    and the result carries that pose, its G and its distance."""
+    from packitin_planner.planner_node import PlannerNode
+
+    graph = in_process_graph
+    start_hardware(graph, tmp_path, mode="lockstep", lockstep_lead=0.04)
+    mpc = start_mpc(graph, min_state_advance=0.0375, **{
+        "new_placements.max": 1, "thresholds.stall_time": 0.5})
+    client = Client(graph)
+    wait_ready(graph, mpc)
+
+    response = client.result(client.send(TOO_LOW, time_limit=4.0), timeout=120.0)
+    result = response.result
+    assert result.outcome == TaskStatus.OUTCOME_TIMEOUT, result.message
+    assert result.new_placements == 0
+    assert result.pack_pose.pose.position.z == pytest.approx(TOO_LOW[2])
+
+    graph.add(PlannerNode(context=graph.context, parameter_overrides=[
+        Parameter("state_source", value="ground_truth"), Parameter("num_samples", value=60)]))
+    graph.wait_for(lambda: mpc.placement_client.service_is_ready(), 20.0, "/plan_placement")
+    count = len(client.statuses)
+    response = client.result(client.send(TOO_LOW, time_limit=20.0), timeout=300.0)
+    result = response.result
+    assert result.outcome == TaskStatus.OUTCOME_SUCCESS, result.message
+    assert result.new_placements == 1
+    new = np.array([getattr(result.pack_pose.pose.position, a) for a in "xyz"])
+    assert result.pack_pose.header.frame_id == "world"
+    assert new[2] > TOO_LOW[2] + 0.02, new  # the planner's pose stands on the floor
+    assert mpc.mpc.task.pack_position == pytest.approx(new)
+    # Measured to the new pose: FINE-TUNE is within the base tolerance of its height.
+    assert result.final_distance < 0.08, result.final_distance
+    poses = [s.pack_pose.position.z for s in client.statuses[count:]
+             if s.outcome == TaskStatus.OUTCOME_RUNNING]
+    assert poses[0] == pytest.approx(TOO_LOW[2]) and poses[-1] == pytest.approx(new[2])
+    assert list(client.statuses[-1].collision_objects) == list(result.collision_objects)
+    print(f"new placement {np.round(new, 3).tolist()}, G {list(result.collision_objects)}: "
+          f"success after {result.execution_time:.2f} s, distance {result.final_distance:.3f} m")

@@ -32,6 +32,11 @@ mpc:
       stall_progress: 0.005        # m   back to the pre-pack pose and insert again
       retry_tolerance: 0.01        # m, x-y distance to the pre-pack pose that ends a retry's PRE-PACK
       max_retries: 3               # per goal; 0 = never retry (the paper)
+    new_placements:                # beyond the paper: a new pose after a stalled INSERT
+      max: 0                       # per goal; 0 = keep the goal's pack pose (the paper)
+      service: /plan_placement     # asked, asynchronously, from where the objects are now
+      strategy: physics_informed   # or random (the Uninformed Pose baseline's)
+      timeout: 60.0                # s of wall time for the answer, else the pose is kept
     time_limit: 20.0               # s of sim time when a goal's time_limit is 0 (the paper's)
     continue_to_done: false        # false: succeed and hold at FINE-TUNE (the paper's success)
     log_throttle: 2.0              # s between two warnings of the same kind

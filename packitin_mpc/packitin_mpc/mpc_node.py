@@ -22,6 +22,13 @@ an optimiser error. After the end the node publishes one hold trajectory (the cu
 positions, zero velocity and effort). The result's mean_ee_force averages the external_force
 of /robot_status (50 Hz from the hardware) over the goal.
 
+Beyond the paper, an INSERT that stalls may get a new placement: with new_placements.max > 0
+the node asks /plan_placement (asynchronously: the optimiser thread goes on with the lift back
+to the pre-pack pose) for a pose planned from where the objects are now, and goes on towards
+that pose and its G, at most new_placements.max times a goal. The result carries the pose it
+ended with (final_distance is measured to it) and how many times it was replaced. A refusal, no
+answer within new_placements.timeout or no planner at all keeps the goal's pose (a warning).
+
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is
 outside the container. A NaN, incomplete or stale state skips the cycle (throttled warning) and
@@ -65,6 +72,7 @@ from packitin_msgs.msg import (
     SceneDescription,
     TaskStatus,
 )
+from packitin_msgs.srv import PlanPlacement
 from packitin_sim import panda
 from packitin_sim.catalogue import load_catalogue
 from packitin_sim.ros_util import (
@@ -96,6 +104,8 @@ REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is aver
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
 BAD_STATE_RETRY = 0.02       # s of wall time before retrying after a skipped cycle
 ADVANCE_POLL = 0.0005        # s of wall time between looks for a state min_state_advance on
+PLACEMENT_STRATEGIES = {"physics_informed": PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED,
+                        "random": PlanPlacement.Request.STRATEGY_RANDOM}
 ADVANCE_WAIT = 0.5           # s of wall time after which the MPC plans anyway (a simulator
                              # that refused the last plan waits for a newer one: no deadlock)
 
@@ -158,6 +168,10 @@ class Episode:
     outcome: int = TaskStatus.OUTCOME_RUNNING
     message: str = ""
     done: threading.Event = field(default_factory=threading.Event)
+    new_placements: int = 0               # times the pack pose was replaced after a stall
+    placement_asked_for: object = None    # the task a new placement was last asked for
+    placement_future: object = None       # the pending /plan_placement call ...
+    placement_asked_at: float = 0.0       # ... and when it was sent (s, wall)
 
     @property
     def finished(self) -> bool:
@@ -256,6 +270,18 @@ class MpcNode(Node):
             continue_to_done=p("continue_to_done", False, "after FINE-TUNE is reached (success), "
                                "keep optimising until DONE or the time limit instead of "
                                "finishing and holding"),
+            max_new_placements=p("new_placements.max", 0, "new placements asked of the "
+                                 "planner per goal, each after an INSERT stalls (the held "
+                                 "object goes on towards the new pose and its G); 0 = keep the "
+                                 "goal's pack pose (the paper)", low=0, high=100),
+            placement_service=p("new_placements.service", "/plan_placement", "the "
+                                "PlanPlacement service asked for new placements"),
+            placement_strategy=p("new_placements.strategy", "physics_informed", "how new "
+                                 "placements are planned (random: the Uninformed Pose "
+                                 "baseline's)", choices=tuple(PLACEMENT_STRATEGIES)),
+            placement_timeout=p("new_placements.timeout", 60.0, "s of wall time to wait for a "
+                                "new placement before keeping the pack pose", low=0.1,
+                                high=3600.0),
             log_throttle=p("log_throttle", 2.0, "s between two warnings of the same kind",
                            low=0.0, high=3600.0),
         )
@@ -322,6 +348,8 @@ class MpcNode(Node):
                                  callback_group=inputs)
         self.create_subscription(PumpState, "/pump/state", self._on_pump, SENSOR,
                                  callback_group=inputs)
+        self.placement_client = self.create_client(
+            PlanPlacement, prm["placement_service"], callback_group=inputs)
         self.action_server = ActionServer(
             self, PackObject, "/pack_object", execute_callback=self._execute,
             goal_callback=self._on_goal, cancel_callback=self._on_cancel,
@@ -534,10 +562,16 @@ class MpcNode(Node):
         except RCLError:
             if self.context.ok():
                 raise  # only a shut-down context excuses a failed transition
-        return PackObject.Result(outcome=episode.outcome, message=episode.message,
-                                 execution_time=float(episode.execution_time),
-                                 final_distance=episode.distance(),
-                                 mean_ee_force=float(episode.mean_force()))
+        with self._lock:  # a new placement may not change the pose under the result
+            result = PackObject.Result(outcome=episode.outcome, message=episode.message,
+                                       execution_time=float(episode.execution_time),
+                                       final_distance=episode.distance(),
+                                       mean_ee_force=float(episode.mean_force()),
+                                       collision_objects=list(episode.collision_objects),
+                                       new_placements=episode.new_placements)
+            result.pack_pose.header.frame_id = "world"
+            result.pack_pose.pose = episode.pack_pose
+        return result
 
     # ---- ending a goal -------------------------------------------------------------------------
     def _end(self, episode: Episode, outcome: int, message: str, hold: bool = False) -> bool:
@@ -668,6 +702,17 @@ class MpcNode(Node):
         self._last_good_q = joints.q.copy()
         self._last_hold = -math.inf
         advance = float(self.params["min_state_advance"])
+        if episode.placement_future is not None:
+            self._take_placement(episode, mpc)
+            if episode.placement_future is not None and advance > 0.0:
+                # A lockstep simulator waits for the next plan: waiting for the placement
+                # too keeps the run the same from one run to the next (in real time the
+                # robot goes on lifting meanwhile).
+                time.sleep(ADVANCE_POLL)
+                return True
+            mpc = self.mpc
+            if mpc is None or mpc.task is not episode.task:
+                return False
         if advance > 0.0:
             # Plan from the state the simulator waits at: joints min_state_advance on, and the
             # object states of that moment too (they come after the joint state: planned from
@@ -704,6 +749,8 @@ class MpcNode(Node):
                 + f", held object at {np.round(plan.held_position, 3).tolist()}")
         episode.stage, episode.held_position = plan.stage, plan.held_position
         episode.reached_fine_tune |= plan.stage in (FINE_TUNE, DONE)
+        if not episode.reached_fine_tune:
+            self._ask_for_placement(episode, mpc)
 
         finish = None
         if plan.stage == DONE:
@@ -717,6 +764,82 @@ class MpcNode(Node):
         if finish is not None:
             self._finish(episode, TaskStatus.OUTCOME_SUCCESS, finish)
         return True
+
+    # ---- new placements after a stall -------------------------------------------------------
+    def _ask_for_placement(self, episode: Episode, mpc: PackingMPC) -> None:
+        """Once the task's INSERT has stalled, ask for a new placement (without waiting)."""
+        task = mpc.task
+        if task.retries == 0 or episode.placement_asked_for is task \
+                or episode.placement_future is not None \
+                or episode.new_placements >= int(self.params["max_new_placements"]):
+            return
+        episode.placement_asked_for = task  # once per stalled task, answered or not
+        service = self.params["placement_service"]
+        if not self.placement_client.service_is_ready():
+            self._warn("new_placement", f"INSERT stalled, but no {service} service to ask for "
+                       f"a new placement: keeping the pack pose")
+            return
+        request = PlanPlacement.Request(
+            strategy=PLACEMENT_STRATEGIES[self.params["placement_strategy"]],
+            seed=episode.new_placements + 1, scene_id=mpc.world.scene.scene_id)
+        episode.placement_future = self.placement_client.call_async(request)
+        episode.placement_asked_at = time.monotonic()
+        self.get_logger().info(f"INSERT stalled: asking {service} for a new placement from "
+                               f"where the objects are now")
+
+    def _take_placement(self, episode: Episode, mpc: PackingMPC) -> None:
+        """Go on towards the asked-for placement once it is there (a refusal, a bad answer or
+        none within new_placements.timeout keeps the pack pose)."""
+        future = episode.placement_future
+        if future is None:
+            return
+        if not future.done():
+            waited = time.monotonic() - episode.placement_asked_at
+            if waited > float(self.params["placement_timeout"]):
+                episode.placement_future = None
+                future.cancel()
+                self.get_logger().warn(f"no new placement within {waited:.0f} s: keeping the "
+                                       f"pack pose")
+            return
+        episode.placement_future = None
+        response = future.result() if future.exception() is None else None
+        problem = None
+        if response is None:
+            problem = f"the call failed ({future.exception()})"
+        elif not response.success:
+            problem = f"refused: {response.message}"
+        elif response.pack_pose.header.frame_id not in WORLD_FRAMES:
+            problem = f"its pose is in frame {response.pack_pose.header.frame_id!r}"
+        elif response.scene_id != mpc.world.scene.scene_id:
+            problem = (f"planned in scene {response.scene_id!r}, the model is of "
+                       f"{mpc.world.scene.scene_id!r}")
+        elif episode.reached_fine_tune:
+            return  # the retry reached the base meanwhile: nothing to replace
+        if problem is None:
+            position, orientation = from_pose(response.pack_pose.pose)
+            G = list(response.collision_objects)
+            with self._mpc_lock:
+                if self.mpc is not mpc or mpc.task is not episode.task or episode.finished:
+                    return  # the goal or the model went meanwhile
+                try:
+                    mpc.set_goal(position, G, orientation)
+                except ValueError as error:
+                    problem = str(error)
+                else:
+                    with self._lock:
+                        episode.task = mpc.task
+                        episode.pack_position = position
+                        episode.pack_pose = response.pack_pose.pose
+                        episode.collision_objects = G
+                        episode.new_placements += 1
+                        episode.stage = mpc.task.stage
+        if problem is not None:
+            self.get_logger().warn(f"new placement not used, keeping the pack pose: {problem}")
+            return
+        self.get_logger().info(
+            f"new placement {episode.new_placements} of {self.params['max_new_placements']}: "
+            f"pack at {np.round(episode.pack_position, 3).tolist()}, G = "
+            f"{episode.collision_objects}")
 
     # ---- output --------------------------------------------------------------------------------
     def _trajectory(self, stamp: float) -> JointTrajectory:

@@ -3,6 +3,7 @@ and every kind of bad input answered with success=false while the node keeps ser
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -203,6 +204,17 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
     refused(f"but the latest /scene is {SCENE.scene_id!r}: a newer /scene may be on its way",
             catching_up=True, scene_id="scene_999999")
     assert served(scene_id=SCENE.scene_id).scene_id == SCENE.scene_id
+    # A new scene of the same geometry keeps the planner's model; the answer still names the
+    # scene it was planned in (it had named the first, and the MPC refused such new
+    # placements as planned in another scene).
+    client.publish_scene(dataclasses.replace(SCENE, scene_id="same_geometry"))
+    in_process_graph.wait_for(lambda: planner._scene.scene_id == "same_geometry", 20.0,
+                              "the planner to take in the renamed scene")
+    assert served().scene_id == "same_geometry"
+    assert served(scene_id="same_geometry").scene_id == "same_geometry"
+    client.publish_scene()
+    in_process_graph.wait_for(lambda: planner._scene.scene_id == SCENE.scene_id, 20.0,
+                              "the planner to take in the scene again")
 
     # A broken state: NaN in a pose, an object missing.
     client.state = state_message(version=2, nan_in="tea_box")

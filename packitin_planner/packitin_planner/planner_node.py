@@ -210,7 +210,7 @@ class PlannerNode(Node):
     def _on_plan(self, request: PlanPlacement.Request, response: PlanPlacement.Response):
         start = time.perf_counter()
         try:
-            result, planner, frame_id = self._plan(request)
+            result, planner, frame_id, scene_id = self._plan(request)
         except PlanningInputError as error:
             response.success, response.message = False, str(error)
             self.get_logger().warn(f"plan refused: {error}")
@@ -228,7 +228,9 @@ class PlannerNode(Node):
         response.cost = float(result.cost)
         response.samples_evaluated = result.samples_evaluated
         response.planning_time = time.perf_counter() - start
-        response.scene_id = planner.scene.scene_id
+        # The scene planned in, not the planner's: a planner built for an earlier scene of the
+        # same geometry is kept (its model holds), and its scene's id is that scene's.
+        response.scene_id = scene_id
         response.message = _summary(result)
         self.get_logger().info(f"{response.message} in {response.planning_time * 1e3:.0f} ms")
         if self.params["markers"]:
@@ -240,7 +242,8 @@ class PlannerNode(Node):
         return response
 
     def _plan(self, request: PlanPlacement.Request):
-        """(result, the planner that made it, frame id); PlanningInputError on bad input."""
+        """(result, the planner that made it, frame id, scene id); PlanningInputError on bad
+        input."""
         strategy = STRATEGY_NAMES.get(request.strategy)
         if strategy is None:
             raise PlanningInputError(
@@ -274,7 +277,7 @@ class PlannerNode(Node):
         age = time.monotonic() - received
         if age > 1.0:
             result.notes.append(f"planned from a state received {age:.1f} s ago")
-        return result, planner, state.header.frame_id or DEFAULT_FRAME
+        return result, planner, state.header.frame_id or DEFAULT_FRAME, scene.scene_id
 
     def _planner_for(self, scene: Scene, object_name: str) -> PlacementPlanner:
         """The planner of scene and object, built (model compile, a few ms) on first use."""

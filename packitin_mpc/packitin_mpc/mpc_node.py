@@ -24,10 +24,12 @@ of /robot_status (50 Hz from the hardware) over the goal.
 
 Beyond the paper, an INSERT that stalls may get a new placement: with new_placements.max > 0
 the node asks /plan_placement (asynchronously: the optimiser thread goes on with the lift back
-to the pre-pack pose) for a pose planned from where the objects are now, and goes on towards
-that pose and its G, at most new_placements.max times a goal. The result carries the pose it
-ended with (final_distance is measured to it) and how many times it was replaced. A refusal, no
-answer within new_placements.timeout or no planner at all keeps the goal's pose (a warning).
+to the pre-pack pose, or under a lockstep simulator, min_state_advance > 0, waits for the answer
+without planning, so that runs repeat) for a pose planned from where the objects are now, and
+goes on towards that pose and its G, at most new_placements.max times a goal. The result
+carries the pose it ended with (final_distance is measured to it) and how many times it was
+replaced. A refusal, no answer within new_placements.timeout or no planner at all keeps the
+goal's pose (a warning).
 
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is

@@ -206,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
+    from packitin_sim.ros_util import spin_until_shutdown
+
     make_typestore()  # fail early if the project's types cannot be loaded
     rclpy.init()
     node = rclpy.create_node("packitin_replay")
@@ -213,14 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
 
-    def spin():  # discovery and graph events while the main thread publishes
-        try:
-            executor.spin()
-        except Exception:  # the context was shut down: the normal way out
-            if rclpy.ok():
-                raise
-
-    spinner = threading.Thread(target=spin, daemon=True)
+    # Discovery and graph events while the main thread publishes, until the shutdown below.
+    spinner = threading.Thread(target=spin_until_shutdown, args=(executor,), daemon=True)
     spinner.start()
     stop = lambda: not rclpy.ok()  # noqa: E731
     try:

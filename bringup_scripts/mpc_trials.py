@@ -10,14 +10,17 @@ line. Usage:
 
   mpc_trials.py [--seeds 0-3,7 | --scenes N] [--jobs 2] [--time-limit 20] [--held-mode rigid]
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
-                [--cycle 0.04] [--replans 1]
+                [--cycle 0.04] [--replans 1 [--replan-as-retry]]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
 cycle after its state): 0.04 s by default; the graph in lockstep gives about 0.02 s, in real
 time on two cores about 0.14 s.
 
 --replans N: after an INSERT stalls, plan the placement again from where the objects are now
-and go for that goal instead (at most N times a scene; the graph does not do this).
+and go for that goal instead (at most N times a scene; the MPC node's new_placements.max).
+--replan-as-retry: the new goal starts as the stalled one's retry (lifting to its pre-pack pose
+first, as the MPC node does); without it, afresh (in PRE-PACK, where a carton already low over
+the spot goes straight on to INSERT).
 """
 
 from __future__ import annotations
@@ -114,9 +117,9 @@ def run_scene(job: dict) -> dict:
         weights = load_weights(job["weights"]) if job["weights"] else None
         mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"]), weights)
 
-        def set_goal(placement):
+        def set_goal(placement, retries=0):
             mpc.set_goal(placement.pack_pos, list(placement.collision_objects),
-                         None if job["no_yaw"] else placement.pack_quat)
+                         None if job["no_yaw"] else placement.pack_quat, retries)
 
         set_goal(placement)
         trace = []
@@ -124,11 +127,11 @@ def run_scene(job: dict) -> dict:
 
         def on_cycle(plan, e):
             nonlocal pack, G
-            if len(replans) < job["replans"] and mpc.task.retries > 0:
+            if len(replans) < job["replans"] and mpc.task.stalls > 0:
                 # The INSERT stalled: plan again from where the objects are now.
                 poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
                 again = planner.plan(poses, seed=job["plan_seed"] + len(replans) + 1)
-                set_goal(again)
+                set_goal(again, mpc.task.retries if job["replan_as_retry"] else 0)
                 pack, G = again.pack_pos, list(again.collision_objects)
                 replans.append((round(e.time, 3), np.round(pack, 4).tolist(), G))
             if job["trace"]:
@@ -201,6 +204,8 @@ def main() -> None:
     parser.add_argument("--replans", type=int, default=0,
                         help="placements planned again from the current scene after an INSERT "
                              "stalls, at most this many per scene")
+    parser.add_argument("--replan-as-retry", action="store_true",
+                        help="a re-planned goal starts as the stalled goal's retry")
     args = parser.parse_args()
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(args.scenes))
     if not seeds or args.jobs < 1 or not 0.001 <= args.cycle <= 1.0:
@@ -212,7 +217,7 @@ def main() -> None:
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
-                 replans=args.replans)
+                 replans=args.replans, replan_as_retry=args.replan_as_retry)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -251,6 +256,7 @@ def main() -> None:
                "overrides": args.set, "planner_overrides": args.planner_set,
                "weights": args.weights or "default",
                "goal_yaw": not args.no_yaw, "replans": args.replans,
+               "replan_as_retry": args.replan_as_retry,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

@@ -55,9 +55,12 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
         for metric in ("execution_time", "final_distance", "mean_ee_force", "m_pos", "m_rot",
                        "m_per"):
             assert set(summary["metrics"][metric]) >= {"mean", "std"}
+        assert summary["new_placements"] == {"trials": 0, "success": 0}  # none asked (0 = off)
     for t in trials:  # 0.6 s cannot pack: every trial ends on its time limit
         assert t["outcome"] == "timeout", t
         assert t["seed"] in results["config"]["seeds"] and len(t["pack_pose"]) == 7
+        # The pose the MPC ended with: the planned one (no stall replaced it).
+        assert t["new_placements"] == 0 and t["final_pack_pose"] == t["pack_pose"]
     # Every method saw the same scenes.
     assert {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "packitin"} == \
         {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "uninformed_pose"}

@@ -99,10 +99,11 @@ class PackingMPC:
         self._data = mujoco.MjData(self.world.model)
 
     def set_goal(self, pack_position: np.ndarray, collision_objects: list[str],
-                 pack_quat: np.ndarray | None = None) -> None:
+                 pack_quat: np.ndarray | None = None, retries: int = 0) -> None:
         """A new packing goal: G by name; objects not in the model (Uninformed Physics) are
-        ignored; pack_quat (wxyz), when given, is the yaw to pack at. Raises ValueError for a
-        goal outside the container."""
+        ignored; pack_quat (wxyz), when given, is the yaw to pack at; retries > 0: it replaces
+        a goal that stalled so many times and starts as their retry (PackingTask). Raises
+        ValueError for a goal outside the container."""
         pack_position = np.asarray(pack_position, float)
         if pack_position.shape != (3,) or not np.all(np.isfinite(pack_position)):
             raise ValueError("the pack position must be 3 finite numbers")
@@ -127,7 +128,7 @@ class PackingMPC:
         repulsed = tuple(names.index(n) for n in collision_objects if n in names)
         inside = lambda p: bool(np.all(np.abs(container.world_to_container(p)[:2]) <= half))
         self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside,
-                                yaw_axis, self.options.timestep)
+                                yaw_axis, self.options.timestep, retries)
         self.optimizer.reset_controls()
         self._steps_clock.reset()
 

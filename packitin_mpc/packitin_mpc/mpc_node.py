@@ -771,7 +771,7 @@ class MpcNode(Node):
     def _ask_for_placement(self, episode: Episode, mpc: PackingMPC) -> None:
         """Once the task's INSERT has stalled, ask for a new placement (without waiting)."""
         task = mpc.task
-        if task.retries == 0 or episode.placement_asked_for is task \
+        if task.stalls == 0 or episode.placement_asked_for is task \
                 or episode.placement_future is not None \
                 or episode.new_placements >= int(self.params["max_new_placements"]):
             return

@@ -51,10 +51,14 @@ class PackingTask:
 
     def __init__(self, pack_position: np.ndarray, repulsed: tuple[int, ...],
                  thresholds: StageThresholds = StageThresholds(), inside=None,
-                 yaw_axis: np.ndarray | None = None, timestep: float = 0.006):
+                 yaw_axis: np.ndarray | None = None, timestep: float = 0.006,
+                 retries: int = 0):
         """timestep: s per MPC model step (the unit of update's elapsed_steps).
         inside(p) -> bool: whether a held-object position is over the container's floor;
-        reaching the pack height anywhere else is not reaching the base."""
+        reaching the pack height anywhere else is not reaching the base.
+        retries: stalls of an earlier goal this one replaces (a new placement after a stall):
+        it starts as their retry, lifting to its pre-pack pose first, and counts on from
+        them towards max_retries."""
         self.inside = inside or (lambda p: True)
         self.pack_position = np.asarray(pack_position, float)
         self.repulsed = tuple(repulsed)
@@ -64,7 +68,8 @@ class PackingTask:
         self.timestep = timestep
         self.stage = PRE_PACK
         self.insert_steps = 0  # MPC model steps spent in INSERT (drives the OR decay)
-        self.retries = 0       # INSERTs that stalled and went back to the pre-pack pose
+        self.retries = retries  # INSERTs that stalled and went back to the pre-pack pose
+        self.stalls = 0         # ... of them this task's own
         self._lowest = np.inf  # the lowest held height of this INSERT ...
         self._stalled_steps = 0  # ... and the steps since it last got stall_progress lower
 
@@ -135,6 +140,7 @@ class PackingTask:
                 if self._stalled_steps * self.timestep >= th.stall_time \
                         and self.retries < th.max_retries:
                     self.retries += 1
+                    self.stalls += 1
                     self.stage = PRE_PACK
         if self.stage == FINE_TUNE and self.distance(p) < th.fine_tune_tolerance:
             self.stage = DONE

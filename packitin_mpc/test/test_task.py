@@ -66,3 +66,22 @@ def test_a_retry_that_reaches_the_base_on_its_way_counts_as_reaching_it():
     _hold(beside, stuck, th.stall_time + 0.1)
     outside = PACK + [2 * th.pre_pack_tolerance, 0.0, 0.5 * th.base_tolerance]
     assert beside.update(outside) == PRE_PACK, "at the height, but not over the pack pose"
+
+
+def test_a_goal_replacing_a_stalled_one_starts_as_its_retry():
+    """A new placement after a stall (retries given): low over the new spot it lifts first,
+    needs the retry's tolerance, and its stalls count on towards max_retries."""
+    th = StageThresholds(max_retries=2)
+    task = PackingTask(PACK, (), th, timestep=DT, retries=1)
+    assert task.retries == 1 and task.stalls == 0
+    low = PACK + [0.0, 0.0, 0.066]
+    assert task.update(low) == PRE_PACK, "a fresh goal would go on to INSERT from here"
+    fresh = PackingTask(PACK, (), th, timestep=DT)
+    assert fresh.update(low) == INSERT
+    assert task.update(task.pre_pack_position + [0.0, 2 * th.retry_tolerance, 0.0]) == PRE_PACK
+    assert task.update(task.pre_pack_position) == INSERT
+    _hold(task, low, th.stall_time + 0.1)
+    assert task.stage == PRE_PACK and task.retries == 2 and task.stalls == 1
+    task.update(task.pre_pack_position)
+    assert set(_hold(task, low, 2 * th.stall_time)) == {INSERT}, "max_retries reached"
+    assert task.stalls == 1

@@ -169,6 +169,10 @@ def test_estimator_killed_the_mpc_holds_and_resumes_when_it_is_back(g):
                      "the MPC to resume the same goal")
     response = end_run(g, handle)
     assert response.result.outcome == TaskStatus.OUTCOME_ABORTED  # canceled: a clear outcome
+    # Silent for longer than 3 s, the MPC subscribed to the object states anew (once in CI it
+    # never received the restarted estimator's states on its first subscription).
+    w.local.wait_for(lambda: "no message on /estimator/objects for 3 s: subscribed anew"
+                     in g.processes.log_text("mpc"), 10.0, "the MPC's resubscription warning")
 
 
 def test_planner_killed_the_run_goes_on_and_a_restarted_planner_answers(g):

@@ -105,6 +105,8 @@ QUATERNION_TOLERANCE = 0.05  # | |q| - 1 | beyond which an object orientation is
 REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is averaged
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
 BAD_STATE_RETRY = 0.02       # s of wall time before retrying after a skipped cycle
+RESUBSCRIBE_AFTER = 3.0      # s of wall time without a sample of a polled stream that had
+                             # samples, after which its subscription is made anew
 ADVANCE_POLL = 0.0005        # s of wall time between looks for a state min_state_advance on
 PLACEMENT_STRATEGIES = {"physics_informed": PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED,
                         "random": PlanPlacement.Request.STRATEGY_RANDOM}
@@ -126,6 +128,37 @@ class ObjectsSample:
     stamp: float
     poses: dict           # name -> (pos, quat wxyz)
     velocities: dict      # name -> (6,) world (angular, linear)
+
+
+class PolledStream:
+    """A depth-1 subscription of a node nobody spins, read by take() (see the module
+    docstring)."""
+
+    def __init__(self, node: Node, msg_type, topic: str):
+        self.node, self.msg_type, self.topic = node, msg_type, topic
+        self.subscription = node.create_subscription(msg_type, topic, lambda msg: None, NEWEST)
+        self.last_sample: float | None = None  # s (monotonic) of the last sample taken
+
+    def take(self):
+        """The newest unread sample: (msg, when it was received, s on time.time()) or None."""
+        with self.subscription.handle:
+            taken = self.subscription.handle.take_message(self.msg_type, False)
+        if taken is None:
+            return None
+        self.last_sample = time.monotonic()
+        msg, info = taken
+        received = (info or {}).get("received_timestamp") or 0
+        return msg, received * 1e-9 if received > 0 else time.time()
+
+    def silent_for(self) -> float:
+        """s since the last sample (0 before the first: a stream not yet there is not lost)."""
+        return 0.0 if self.last_sample is None else time.monotonic() - self.last_sample
+
+    def resubscribe(self) -> None:
+        self.node.destroy_subscription(self.subscription)
+        self.subscription = self.node.create_subscription(self.msg_type, self.topic,
+                                                          lambda msg: None, NEWEST)
+        self.last_sample = time.monotonic()  # the next try after another quiet period
 
 
 class Latest:
@@ -334,12 +367,12 @@ class MpcNode(Node):
         # Polled by the optimiser thread, never spun (see the module docstring).
         self._reader = rclpy.create_node("mpc_state_reader", context=self.context,
                                          start_parameter_services=False)
-        self._joint_sub = self._reader.create_subscription(
-            JointState, "/joint_states", lambda msg: None, NEWEST)
         self.object_state_topic = prm["object_state_topic"] if self.informed else ""
-        self._objects_sub = self._reader.create_subscription(
-            ObjectStateArray, self.object_state_topic, lambda msg: None, NEWEST) \
-            if self.informed else None
+        self._polled = {"joints": PolledStream(self._reader, JointState, "/joint_states")}
+        if self.informed:
+            self._polled["objects"] = PolledStream(self._reader, ObjectStateArray,
+                                                   self.object_state_topic)
+        self.resubscriptions = 0
         actions = ReentrantCallbackGroup()  # execute callbacks wait for their goal's end
         self.pub_trajectory = self.create_publisher(JointTrajectory, "/joint_trajectory", 10)
         self.pub_status = self.create_publisher(TaskStatus, "/mpc/status", LATCHED)
@@ -403,27 +436,23 @@ class MpcNode(Node):
                                f"{len(mpc.world.object_names)} objects "
                                f"{list(mpc.world.object_names)}")
 
-    @staticmethod
-    def _take(subscription):
-        """The newest unread sample of a polled subscription: (msg, received s) or None."""
-        if subscription is None:
-            return None
-        with subscription.handle:
-            taken = subscription.handle.take_message(subscription.msg_type, False)
-        if taken is None:
-            return None
-        msg, info = taken
-        received = (info or {}).get("received_timestamp") or 0
-        return msg, received * 1e-9 if received > 0 else time.time()
-
     def _poll_inputs(self) -> None:
         """Move the newest joint state and object states into the holders (optimiser thread)."""
-        taken = self._take(self._joint_sub)
-        if taken is not None:
-            self._on_joint_state(*taken)
-        taken = self._take(self._objects_sub)
-        if taken is not None:
-            self._on_objects(taken[0])
+        for name, stream in self._polled.items():
+            taken = stream.take()
+            if taken is not None:
+                if name == "joints":
+                    self._on_joint_state(*taken)
+                else:
+                    self._on_objects(taken[0])
+            elif stream.silent_for() > RESUBSCRIBE_AFTER:
+                # Once in a CI run, the MPC never received the states of a restarted estimator
+                # that everyone else received: a subscription made anew matches it.
+                stream.resubscribe()
+                self.resubscriptions += 1
+                self._warn("resubscribe", f"no message on {stream.topic} for "
+                           f"{RESUBSCRIBE_AFTER:g} s: subscribed anew ({self.resubscriptions} "
+                           f"so far)")
 
     def _on_joint_state(self, msg: JointState, received: float) -> None:
         names = tuple(msg.name)

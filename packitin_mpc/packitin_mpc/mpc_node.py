@@ -136,8 +136,11 @@ class PolledStream:
 
     def __init__(self, node: Node, msg_type, topic: str):
         self.node, self.msg_type, self.topic = node, msg_type, topic
-        self.subscription = node.create_subscription(msg_type, topic, lambda msg: None, NEWEST)
+        self.subscription = self._subscribe()
         self.last_sample: float | None = None  # s (monotonic) of the last sample taken
+
+    def _subscribe(self):
+        return self.node.create_subscription(self.msg_type, self.topic, lambda msg: None, NEWEST)
 
     def take(self):
         """The newest unread sample: (msg, when it was received, s on time.time()) or None."""
@@ -156,8 +159,7 @@ class PolledStream:
 
     def resubscribe(self) -> None:
         self.node.destroy_subscription(self.subscription)
-        self.subscription = self.node.create_subscription(self.msg_type, self.topic,
-                                                          lambda msg: None, NEWEST)
+        self.subscription = self._subscribe()
         self.last_sample = time.monotonic()  # the next try after another quiet period
 
 
@@ -368,10 +370,13 @@ class MpcNode(Node):
         self._reader = rclpy.create_node("mpc_state_reader", context=self.context,
                                          start_parameter_services=False)
         self.object_state_topic = prm["object_state_topic"] if self.informed else ""
-        self._polled = {"joints": PolledStream(self._reader, JointState, "/joint_states")}
+        # (stream, what takes its samples: message and arrival time)
+        self._polled = [(PolledStream(self._reader, JointState, "/joint_states"),
+                         self._on_joint_state)]
         if self.informed:
-            self._polled["objects"] = PolledStream(self._reader, ObjectStateArray,
-                                                   self.object_state_topic)
+            self._polled.append((PolledStream(self._reader, ObjectStateArray,
+                                              self.object_state_topic),
+                                 lambda msg, received: self._on_objects(msg)))
         self.resubscriptions = 0
         actions = ReentrantCallbackGroup()  # execute callbacks wait for their goal's end
         self.pub_trajectory = self.create_publisher(JointTrajectory, "/joint_trajectory", 10)
@@ -438,13 +443,10 @@ class MpcNode(Node):
 
     def _poll_inputs(self) -> None:
         """Move the newest joint state and object states into the holders (optimiser thread)."""
-        for name, stream in self._polled.items():
+        for stream, on_sample in self._polled:
             taken = stream.take()
             if taken is not None:
-                if name == "joints":
-                    self._on_joint_state(*taken)
-                else:
-                    self._on_objects(taken[0])
+                on_sample(*taken)
             elif stream.silent_for() > RESUBSCRIBE_AFTER:
                 # Once in a CI run, the MPC never received the states of a restarted estimator
                 # that everyone else received: a subscription made anew matches it.

@@ -11,10 +11,15 @@ line. Usage:
   mpc_trials.py [--seeds 0-3,7 | --scenes N] [--jobs 2] [--time-limit 20] [--held-mode rigid]
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
                 [--cycle 0.04] [--replans 1 [--replan-as-retry]]
+                [--plan-delay cycle|none] [--objects truth|estimator]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
 cycle after its state): 0.04 s by default; the graph in lockstep gives about 0.02 s, in real
 time on two cores about 0.14 s.
+
+--plan-delay none: each plan acts at once, from the state it was made from (the graph's
+lockstep hardware without its controller.command_delay). --objects estimator: the MPC gets
+the object states from mocap frames through the physics estimator, as in the graph.
 
 --replans N: after an INSERT stalls, plan the placement again from where the objects are now
 and go for that goal instead (at most N times a scene; the MPC node's new_placements.max).
@@ -41,10 +46,11 @@ ros_isolation.isolate_this_process()
 
 import numpy as np  # noqa: E402
 
+from packitin_estimator.physics_estimator import PhysicsEstimator  # noqa: E402
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
 from packitin_mpc.costs import load_weights  # noqa: E402
 from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
-from packitin_sim.emulator import ControllerConfig, Emulator  # noqa: E402
+from packitin_sim.emulator import ControllerConfig, Emulator, Rate  # noqa: E402
 from packitin_sim.scene import generate_scene  # noqa: E402
 from packitin_sim.world import World, WorldOptions  # noqa: E402
 
@@ -104,6 +110,36 @@ def yaw_error(task, world) -> float:
     return task.yaw_error(world.data.xmat[world.held_body].reshape(3, 3)[:, 0])
 
 
+class MocapThroughEstimator:
+    """Object states as the graph's MPC gets them: the emulator's bodies read at the mocap's
+    frame rate (exact, every one seen: the `ideal` profile) and the joints at the joint-state
+    rate, into the physics estimator, which is asked at each cycle. An observed object's pose
+    is then its latest frame and its velocity a fit over the last frames, not the truth."""
+
+    def __init__(self, scene, mocap_rate: float = 120.0, joint_rate: float = 500.0):
+        self.estimator = PhysicsEstimator(scene)
+        self.mocap, self.joints = Rate(mocap_rate), Rate(joint_rate)
+
+    def observe(self, e) -> None:
+        t, w = e.time, e.world
+        if self.joints.due(t):
+            q, qd, _ = e.joint_state()
+            self.estimator.add_joint_state(t, q, qd)
+        if self.mocap.due(t):
+            for name in self.estimator.names:
+                self.estimator.add_measurement(t, name, *w.object_pose(name))
+
+    def measure(self, e):
+        # The lockstep hardware sends a frame of the moment it waits at, as here.
+        self.mocap.next = self.joints.next = 0.0
+        self.observe(e)
+        objects, velocities = {}, {}
+        for estimate in self.estimator.update(e.time):
+            objects[estimate.name] = (estimate.pos, estimate.quat)
+            velocities[estimate.name] = np.concatenate([estimate.angular, estimate.linear])
+        return objects, velocities
+
+
 def run_scene(job: dict) -> dict:
     seed = job["seed"]
     wall = time.perf_counter()
@@ -146,7 +182,9 @@ def run_scene(job: dict) -> dict:
                               "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
                                           for n in G}})
 
-        loop = ClosedLoop(emulator, mpc, cycle=job["cycle"])
+        sensor = MocapThroughEstimator(scene) if job["objects"] == "estimator" else None
+        loop = ClosedLoop(emulator, mpc, cycle=job["cycle"], delayed=job["delayed"],
+                          sensor=sensor)
         result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
         held = mpc.held_position(mpc.full_state(loop.measure()))
         mpc.optimizer.close()
@@ -198,6 +236,12 @@ def main() -> None:
     parser.add_argument("--cycle", type=float, default=0.04,
                         help="s of sim time per MPC cycle (each plan reaches the robot a "
                              "cycle after its state)")
+    parser.add_argument("--plan-delay", choices=["cycle", "none"], default="cycle",
+                        help="cycle: a plan reaches the robot a cycle after its state (real "
+                             "time); none: at once (the graph's lockstep hardware waits)")
+    parser.add_argument("--objects", choices=["truth", "estimator"], default="truth",
+                        help="the MPC's object states: the emulator's, or mocap frames "
+                             "through the physics estimator (as in the graph)")
     parser.add_argument("--trace", default="", help="write per-cycle traces to this folder")
     parser.add_argument("--no-yaw", action="store_true",
                         help="goal without the planner's yaw (position only)")
@@ -217,7 +261,8 @@ def main() -> None:
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
-                 replans=args.replans, replan_as_retry=args.replan_as_retry)
+                 replans=args.replans, replan_as_retry=args.replan_as_retry,
+                 delayed=args.plan_delay == "cycle", objects=args.objects)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -256,7 +301,8 @@ def main() -> None:
                "overrides": args.set, "planner_overrides": args.planner_set,
                "weights": args.weights or "default",
                "goal_yaw": not args.no_yaw, "replans": args.replans,
-               "replan_as_retry": args.replan_as_retry,
+               "replan_as_retry": args.replan_as_retry, "plan_delay": args.plan_delay,
+               "objects": args.objects,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

@@ -203,12 +203,22 @@ class ClosedLoop:
     `cycle` seconds with the previous plan while the next one is 'computed' from the state at
     the cycle's start, as the asynchronous MPC does on the real system."""
 
-    def __init__(self, emulator, mpc: PackingMPC, cycle: float = 0.04):
+    def __init__(self, emulator, mpc: PackingMPC, cycle: float = 0.04, delayed: bool = True,
+                 sensor=None):
+        """delayed: a plan reaches the robot a cycle after the state it was made from (the
+        asynchronous MPC in real time); False: at once (the graph's lockstep hardware waits
+        for it). sensor: the object states come from `sensor.measure(emulator)` instead of
+        the ground truth, and `sensor.observe(emulator)` sees every physics step (mocap
+        through the estimator, say)."""
         self.emulator, self.mpc, self.cycle = emulator, mpc, cycle
+        self.delayed, self.sensor = delayed, sensor
 
     def measure(self) -> MeasuredState:
         e, w = self.emulator, self.emulator.world
         q, qd = w.arm_state()
+        if self.sensor is not None:
+            objects, velocities = self.sensor.measure(e)
+            return MeasuredState(e.time, q, qd, objects, velocities)
         objects, velocities = {}, {}
         for name, body in zip(w.object_names, w.object_bodies, strict=True):
             objects[name] = w.object_pose(name)
@@ -228,15 +238,19 @@ class ClosedLoop:
             measured = self.measure()
             new_plan = self.mpc.plan(measured)
             iteration_times.append(new_plan.stats.total_time)
-            # The new plan reaches the robot one cycle after the state it was made from.
+            if not self.delayed:
+                self._command(new_plan)
             steps = int(round(self.cycle / e.model.opt.timestep))
             for _ in range(steps):
                 e.step()
+                if self.sensor is not None:
+                    self.sensor.observe(e)
                 forces.append(float(np.linalg.norm(e.external_force)))
                 if e.force_stopped or e.pump.state == PUMP_DETACHED:
                     break
             plan = new_plan
-            e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))
+            if self.delayed:  # the new plan reaches the robot a cycle after its state
+                self._command(plan)
             cycles += 1
             if on_cycle is not None:
                 on_cycle(plan, e)
@@ -254,6 +268,11 @@ class ClosedLoop:
                              float(np.mean(forces)) if forces else 0.0, cycles,
                              float(np.mean(iteration_times)) if iteration_times else math.nan,
                              float(np.max(forces)) if forces else 0.0)
+
+
+    def _command(self, plan: Plan) -> None:
+        e = self.emulator
+        e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))
 
 
 def plan_points(plan: Plan) -> list[dict]:

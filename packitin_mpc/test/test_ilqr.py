@@ -286,3 +286,48 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
                                        err_msg=f"{name} at step {t}, contact {touched}")
     assert in_contact >= 3
     optimizer.close()
+
+
+class RecordingSensor:
+    """Object states shifted from the truth by a known offset, counting what it saw."""
+
+    OFFSET = np.array([0.0, 0.02, 0.0])
+
+    def __init__(self):
+        self.steps, self.measured = 0, []
+
+    def observe(self, emulator):
+        self.steps += 1
+
+    def measure(self, emulator):
+        w = emulator.world
+        objects = {}
+        for name in w.object_names:
+            pos, quat = w.object_pose(name)
+            objects[name] = (pos + self.OFFSET, quat)
+        self.measured.append(objects)
+        return objects, {name: np.zeros(6) for name in objects}
+
+
+def test_the_closed_loop_plans_from_the_sensor_and_commands_at_once_when_not_delayed():
+    scene = upright_scene([(load_catalogue().get("tuna_can"), (0.62, 0.08))])
+    commands = {}
+    for delayed in (True, False):
+        emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
+        mpc = PackingMPC(scene, MPCOptions(horizon=20, threads=1))
+        mpc.set_goal(np.array([0.5, -0.05, 0.01 + 0.105 / 2]), [])
+        sensor = RecordingSensor()
+        loop = ClosedLoop(emulator, mpc, cycle=0.02, delayed=delayed, sensor=sensor)
+        stamps = commands[delayed] = []
+        loop.run(time_limit=0.06, on_cycle=lambda plan, e, stamps=stamps: stamps.append(
+            (plan.start_time, e.last_command_time)))
+        # Every physics step was observed; the MPC's state holds the sensor's object poses.
+        assert sensor.steps == 60
+        x = mpc.full_state(loop.measure())
+        name, qadr = mpc.world.object_names[0], int(mpc.world.object_qpos[0])
+        np.testing.assert_allclose(x[1 + qadr:1 + qadr + 3], sensor.measured[-1][name][0])
+    # Delayed, each plan was sent a cycle after the state it started from; else at that state.
+    for start, sent in commands[True]:
+        assert sent == pytest.approx(start + 0.02)
+    for start, sent in commands[False]:
+        assert sent == pytest.approx(start)

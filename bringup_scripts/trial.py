@@ -72,6 +72,9 @@ def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | Non
         # replanned ~48 times per sim second, a third of them from the same state).
         lead = float(overrides["hardware"].get("lockstep_lead", default_lockstep_lead()))
         overrides.setdefault("mpc", {}).setdefault("min_state_advance", lead - 0.0025)
+        # Each plan acts a cycle after the state it was made from, as in real time (acting
+        # at once, the ROS-free loop packed 26 of 40 scenes against 30).
+        overrides["hardware"].setdefault("controller.command_delay", lead)
     return overrides
 
 

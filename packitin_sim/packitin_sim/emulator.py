@@ -42,6 +42,10 @@ class ControllerConfig:
     kd: np.ndarray = field(default_factory=lambda: PAPER_KD.copy())
     command_timeout: float = 0.25  # s of sim time without a fresh command: hold position
     force_limit: float = math.inf  # N of external force at the end effector: safety stop
+    # s of sim time after its start (the state it was planned from) that a trajectory takes
+    # effect: the time a plan takes to be made and sent, which a lockstep run would otherwise
+    # not have. Later than that, it takes effect on arrival.
+    command_delay: float = 0.0
 
 
 @dataclass
@@ -78,6 +82,7 @@ class Emulator:
     def reset(self) -> None:
         self.world.reset()
         self.trajectory: JointTrajectory | None = None
+        self._pending: list[JointTrajectory] = []  # commanded, waiting for command_delay
         self.last_command_time = -math.inf
         self._hold: JointTrajectory | None = None
         self.force_stopped = False
@@ -107,8 +112,19 @@ class Emulator:
                                panda.TORQUE_LIMITS)
 
     def command(self, trajectory: JointTrajectory) -> None:
-        """Track this trajectory from now on (ignored after a safety stop, until reset)."""
-        self.trajectory = trajectory
+        """Track this trajectory from now on, or with a command_delay from its start + the
+        delay on if that is still to come (ignored after a safety stop, until reset)."""
+        self._pending.append(trajectory)
+        self._take_due_commands()
+
+    def _take_due_commands(self) -> None:
+        delay = self.config.command_delay
+        now = self.time + 1e-9
+        due = [tr for tr in self._pending if delay <= 0 or tr.start_time + delay <= now]
+        if not due:
+            return
+        self._pending = [tr for tr in self._pending if all(tr is not d for d in due)]
+        self.trajectory = due[-1]  # the latest to arrive of those due
         self.last_command_time = self.time
         self._hold = None
 
@@ -131,6 +147,8 @@ class Emulator:
     def step(self, steps: int = 1) -> None:
         w, m, d = self.world, self.model, self.data
         for _ in range(steps):
+            if self._pending:
+                self._take_due_commands()
             q, qd = d.qpos[w.arm_qpos], d.qvel[w.arm_dof]
             q_d, qd_d, tau_ff = self._reference()
             self.torque = pd_ff_torque(q, qd, q_d, qd_d, tau_ff, self.config.kp, self.config.kd,

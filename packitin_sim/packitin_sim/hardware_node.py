@@ -97,6 +97,11 @@ class HardwareNode(Node):
                  "PD velocity gains per joint, Nms/rad (the paper's)"),
             command_timeout=p("controller.command_timeout", 0.25, "s of sim time without a new "
                               "trajectory before the robot holds position", low=0.001, high=10.0),
+            command_delay=p("controller.command_delay", 0.0, "s of sim time after its stamp "
+                            "that a trajectory takes effect (on arrival if later): in lockstep, "
+                            "lockstep_lead makes each plan act a cycle after the state it was "
+                            "planned from, as the time to plan does in real time",
+                            low=0.0, high=10.0),
             force_limit=p("safety.force_limit", 0.0, "N of external end-effector force that "
                           "stops the robot; 0 disables the stop", low=0.0, high=1e4),
             mode=p("mode", "realtime", "realtime: paced by the wall clock (speed_factor); "
@@ -199,6 +204,7 @@ class HardwareNode(Node):
             raise ValueError("controller.kp and controller.kd need 7 values each")
         limit = float(prm["force_limit"])
         config = ControllerConfig(kp=kp, kd=kd, command_timeout=float(prm["command_timeout"]),
+                                  command_delay=float(prm["command_delay"]),
                                   force_limit=limit if limit > 0 else math.inf)
         cameras = np.asarray(prm["cameras"], float)
         if cameras.size < 3:

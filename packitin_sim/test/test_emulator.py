@@ -100,6 +100,36 @@ def test_a_stale_plan_is_not_followed(world):
     assert abs(q[0] - panda.HOME_QPOS[0]) < 0.05 and abs(q[0] - target[0]) > 0.25
 
 
+def test_with_a_command_delay_a_trajectory_acts_that_long_after_its_start(world):
+    emulator = Emulator(world, ControllerConfig(command_delay=0.04))
+    first = panda.HOME_QPOS + np.array([0.2, 0, 0, 0, 0, 0, 0])
+    second = panda.HOME_QPOS + np.array([-0.2, 0, 0, 0, 0, 0, 0])
+    emulator.command(emulator.validate(NAMES, [dict(time=0.0, positions=first.tolist())], 0.0))
+    assert emulator.trajectory is None  # its start was now: it acts from the step at 0.04 s
+    emulator.step(40)
+    assert emulator.trajectory is None
+    emulator.step(1)
+    assert emulator.trajectory is not None and emulator.trajectory.positions[0][0] == first[0]
+    # The next one, started 0.04 s on, takes over at 0.08 s; the first acts until then.
+    emulator.command(emulator.validate(NAMES, [dict(time=0.0, positions=second.tolist())],
+                                       emulator.time))
+    emulator.step(40)
+    assert emulator.trajectory.positions[0][0] == first[0]
+    emulator.step(1)
+    assert emulator.trajectory.positions[0][0] == second[0]
+    # Stamped longer ago than the delay, a trajectory acts on arrival.
+    emulator.command(emulator.validate(NAMES, [dict(time=0.0, positions=first.tolist())],
+                                       emulator.time - 0.1))
+    assert emulator.trajectory.positions[0][0] == first[0]
+
+
+def test_without_a_command_delay_a_trajectory_acts_on_arrival(world):
+    emulator = Emulator(world)
+    target = panda.HOME_QPOS + np.array([0.2, 0, 0, 0, 0, 0, 0])
+    emulator.command(emulator.validate(NAMES, [dict(time=0.0, positions=target.tolist())], 5.0))
+    assert emulator.trajectory is not None  # even one that starts later
+
+
 @pytest.mark.parametrize("pull, holds", [(20.0, True), (30.0, True), (50.0, False)])
 def test_the_cup_lets_go_only_beyond_its_limit(world, pull, holds):
     emulator = Emulator(world)

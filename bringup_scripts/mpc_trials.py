@@ -14,8 +14,8 @@ line. Usage:
                 [--plan-delay cycle|none] [--objects truth|estimator]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
-cycle after its state): 0.04 s by default; the graph in lockstep gives about 0.02 s, in real
-time on two cores about 0.14 s.
+cycle after its state): 0.04 s by default, as the graph's lockstep_lead; in real time on two
+cores about 0.14 s.
 
 --plan-delay none: each plan acts at once, from the state it was made from (the graph's
 lockstep hardware without its controller.command_delay). --objects estimator: the MPC gets

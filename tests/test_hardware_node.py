@@ -237,6 +237,37 @@ def test_lockstep_waits_for_commands(in_process_graph):
     assert probe.sim_time() == pytest.approx(0.1, abs=2e-3)
 
 
+def test_with_a_command_delay_each_command_acts_a_lead_after_its_stamp(in_process_graph):
+    in_process_graph.add(HardwareNode(
+        context=in_process_graph.context,
+        parameter_overrides=[Parameter("mode", value="lockstep"),
+                             Parameter("lockstep_lead", value=0.05),
+                             Parameter("controller.command_delay", value=0.05)]))
+    probe = Probe(in_process_graph)
+    probe.wait("/clock")
+    time.sleep(0.5)
+    home = probe.q()
+
+    def command_and_wait(target_time):
+        """Send joint 1 to +0.3 rad off HOME, stamped now; return q once physics waits."""
+        msg = JointTrajectory(joint_names=NAMES)
+        msg.header.stamp = probe.wait("/clock").clock
+        target = panda.HOME_QPOS + np.array([0.3, 0, 0, 0, 0, 0, 0])
+        msg.points.append(JointTrajectoryPoint(positions=list(target), time_from_start=Duration()))
+        probe.trajectory.publish(msg)
+        probe.wait("/clock", lambda m: m.clock.sec + m.clock.nanosec * 1e-9 >= target_time - 1e-3)
+        time.sleep(0.5)
+        assert probe.sim_time() == pytest.approx(target_time, abs=2e-3)
+        return probe.q()
+
+    # The first command's 0.05 s of physics ran before it acted: the robot held HOME.
+    q = command_and_wait(0.1)
+    assert abs(q[0] - home[0]) < 1e-3
+    # The next command lets physics on; the first one acts meanwhile.
+    q = command_and_wait(0.15)
+    assert q[0] - home[0] > 5e-3
+
+
 HARDWARE_EXE = str(Path(sys.executable).parent / "packitin_hardware")
 HARDWARE_YAML = str(Path(__file__).resolve().parent.parent / "packitin_sim/config/hardware.yaml")
 

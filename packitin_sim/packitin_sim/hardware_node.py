@@ -63,6 +63,10 @@ WORLD_FRAME = "world"
 
 # s (wall clock) the realtime pacing may fall behind and still catch up
 MAX_REALTIME_LAG = 0.05
+# s (wall clock) between republications of the state while physics waits. At 50 Hz, the
+# republishing (and every subscriber waking for it) took more CPU in a lockstep benchmark
+# than the physics did.
+REPUBLISH_PERIOD = 0.1
 
 
 class HardwareNode(Node):
@@ -246,7 +250,7 @@ class HardwareNode(Node):
     def _run_physics(self) -> None:
         wall_start, sim_start = time.monotonic(), None
         rtf_wall, rtf_sim = time.monotonic(), 0.0
-        last_republish = 0.0
+        last_republish, stepped = -math.inf, True
         while self._running and rclpy.ok(context=self.context):
             with self._lock:
                 emulator = self.emulator
@@ -259,15 +263,16 @@ class HardwareNode(Node):
                     if self.pending_steps > 0:
                         self.pending_steps -= 1
                     self._publish_due(emulator.time)
-                    speed = self.speed_factor
+                    speed, stepped = self.speed_factor, True
             now = time.monotonic()
             if blocked:
-                # Waiting for a command (lockstep) or paused: keep subscribers fed with the
-                # current state, at a modest wall rate, without advancing time.
-                if now - last_republish > 0.02:
+                # Waiting for a command (lockstep) or paused: the state of the moment it waits
+                # at goes out at once (a lockstep MPC plans from it, with its mocap frame), then
+                # now and then for late subscribers, without advancing time.
+                if stepped or now - last_republish > REPUBLISH_PERIOD:
                     with self._lock:
                         self._publish_all(self.emulator.time)
-                    last_republish = now
+                    last_republish, stepped = now, False
                 sim_start = None
                 self._wake.wait(0.001)
                 self._wake.clear()

@@ -110,8 +110,10 @@ RESUBSCRIBE_AFTER = 3.0      # s of wall time without a sample of a polled strea
 ADVANCE_POLL = 0.0005        # s of wall time between looks for a state min_state_advance on
 PLACEMENT_STRATEGIES = {"physics_informed": PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED,
                         "random": PlanPlacement.Request.STRATEGY_RANDOM}
-ADVANCE_WAIT = 0.5           # s of wall time after which the MPC plans anyway (a simulator
-                             # that refused the last plan waits for a newer one: no deadlock)
+ADVANCE_WAIT = 2.0           # s of wall time after which the MPC plans anyway (a simulator
+                             # that refused the last plan waits for a newer one: no deadlock).
+                             # At 0.5 s, a benchmark's two graphs on two cores planned up to
+                             # 40 % of a trial's cycles from states before the waiting point.
 
 
 # ---- thread-safe inputs ----------------------------------------------------------------------

@@ -86,8 +86,8 @@ def start_planner(graph, **parameters) -> PlannerNode:
 def wait_until_planner_has(graph, planner: PlannerNode, version: int | None = None) -> None:
     graph.wait_for(lambda: planner._scene is not None, 20.0, "the planner to receive /scene")
     if version is not None:
-        graph.wait_for(lambda: planner._state is not None
-                       and planner._state.header.stamp.sec == version, 20.0,
+        graph.wait_for(lambda: (state := planner.latest_state()) is not None
+                       and state.header.stamp.sec == version, 20.0,
                        f"the planner to receive state version {version}")
 
 

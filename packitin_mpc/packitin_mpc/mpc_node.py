@@ -57,7 +57,6 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -81,6 +80,7 @@ from packitin_sim.ros_util import (
     LATCHED,
     SENSOR,
     LatchedSubscription,
+    PolledStream,
     declare,
     from_pose,
     from_time,
@@ -90,8 +90,6 @@ from packitin_sim.ros_util import (
 )
 from packitin_sim.scene_msg import scene_from_description
 
-NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                    reliability=ReliabilityPolicy.BEST_EFFORT)  # polled streams
 WORLD_FRAMES = ("", "world")
 STAGES = {PRE_PACK: TaskStatus.STAGE_PRE_PACK, INSERT: TaskStatus.STAGE_INSERT,
           FINE_TUNE: TaskStatus.STAGE_FINE_TUNE, DONE: TaskStatus.STAGE_DONE}
@@ -130,39 +128,6 @@ class ObjectsSample:
     stamp: float
     poses: dict           # name -> (pos, quat wxyz)
     velocities: dict      # name -> (6,) world (angular, linear)
-
-
-class PolledStream:
-    """A depth-1 subscription of a node nobody spins, read by take() (see the module
-    docstring)."""
-
-    def __init__(self, node: Node, msg_type, topic: str):
-        self.node, self.msg_type, self.topic = node, msg_type, topic
-        self.subscription = self._subscribe()
-        self.last_sample: float | None = None  # s (monotonic) of the last sample taken
-
-    def _subscribe(self):
-        return self.node.create_subscription(self.msg_type, self.topic, lambda msg: None, NEWEST)
-
-    def take(self):
-        """The newest unread sample: (msg, when it was received, s on time.time()) or None."""
-        with self.subscription.handle:
-            taken = self.subscription.handle.take_message(self.msg_type, False)
-        if taken is None:
-            return None
-        self.last_sample = time.monotonic()
-        msg, info = taken
-        received = (info or {}).get("received_timestamp") or 0
-        return msg, received * 1e-9 if received > 0 else time.time()
-
-    def silent_for(self) -> float:
-        """s since the last sample (0 before the first: a stream not yet there is not lost)."""
-        return 0.0 if self.last_sample is None else time.monotonic() - self.last_sample
-
-    def resubscribe(self) -> None:
-        self.node.destroy_subscription(self.subscription)
-        self.subscription = self._subscribe()
-        self.last_sample = time.monotonic()  # the next try after another quiet period
 
 
 class Latest:

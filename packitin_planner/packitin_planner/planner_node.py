@@ -20,6 +20,7 @@ import traceback
 
 import mujoco.rollout
 import numpy as np
+import rclpy
 from geometry_msgs.msg import Point
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -41,6 +42,7 @@ from packitin_sim.catalogue import ObjectSpec, load_catalogue
 from packitin_sim.ros_util import (
     LATCHED,
     LatchedSubscription,
+    PolledStream,
     declare,
     run_node,
     set_pose,
@@ -129,8 +131,11 @@ class PlannerNode(Node):
         planning = MutuallyExclusiveCallbackGroup()  # one plan at a time: planners are stateful
         inputs = MutuallyExclusiveCallbackGroup()  # states keep arriving while a plan runs
         self.state_topic = STATE_TOPICS[self.params["state_source"]]
-        self.create_subscription(ObjectStateArray, self.state_topic, self._on_state, 10,
-                                 callback_group=inputs)
+        # The object states (60 Hz and more) are taken when a plan is asked for, not
+        # delivered: their callbacks cost this idle node a tenth of a core in a benchmark.
+        self._reader = rclpy.create_node("planner_state_reader", context=self.context,
+                                         start_parameter_services=False)
+        self._states = PolledStream(self._reader, ObjectStateArray, self.state_topic)
         if self.params["scene_file"]:
             self._set_scene(Scene.load(self.params["scene_file"]))
         else:
@@ -180,9 +185,17 @@ class PlannerNode(Node):
         return SetParametersResult(successful=True)
 
     # ---- inputs ----------------------------------------------------------------------------------
-    def _on_state(self, msg: ObjectStateArray) -> None:
+    def _take_state(self) -> None:
+        """The newest object states, if any came since the last look (under the lock)."""
+        taken = self._states.take()
+        if taken is not None:
+            self._state, self._state_received = taken
+
+    def latest_state(self) -> ObjectStateArray | None:
+        """The object states a plan asked for now would start from."""
         with self._lock:
-            self._state, self._state_received = msg, time.monotonic()
+            self._take_state()
+            return self._state
 
     def _on_scene(self, msg: SceneDescription) -> None:
         try:
@@ -251,6 +264,7 @@ class PlannerNode(Node):
                 f"{PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED} (physics informed) or "
                 f"{PlanPlacement.Request.STRATEGY_RANDOM} (random, the Uninformed Pose baseline)")
         with self._lock:
+            self._take_state()
             scene, scene_error, state = self._scene, self._scene_error, self._state
             settings, received = self.settings, self._state_received
         if scene is None:
@@ -274,7 +288,7 @@ class PlannerNode(Node):
             num_samples=int(request.num_samples) or None,  # 0 = the node's default
             settle_steps=int(request.settle_steps) or None, seed=int(request.seed),
             strategy=strategy)
-        age = time.monotonic() - received
+        age = time.time() - received
         if age > 1.0:
             result.notes.append(f"planned from a state received {age:.1f} s ago")
         return result, planner, state.header.frame_id or DEFAULT_FRAME, scene.scene_id
@@ -362,6 +376,7 @@ class PlannerNode(Node):
         if self._rollout is not None:
             self._rollout.close()
             self._rollout = None
+        self._reader.destroy_node()
         return super().destroy_node()
 
 

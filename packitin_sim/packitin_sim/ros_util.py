@@ -306,3 +306,42 @@ class LatchedSubscription:
                 f" subscribing again (a missed latched sample is replayed to a new reader)")
         old, self.subscription = self.subscription, self._subscribe()
         self._node.destroy_subscription(old)
+
+
+# Polled streams: the newest sample only, best effort (a lost one is superseded anyway).
+NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                    reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+class PolledStream:
+    """A depth-1 subscription of a node nobody spins, read by take(): the newest sample of a
+    high-rate stream without an executor waking for every message (in a Python process that
+    executes callbacks, each costs more than the message's own work)."""
+
+    def __init__(self, node: Node, msg_type, topic: str):
+        self.node, self.msg_type, self.topic = node, msg_type, topic
+        self.subscription = self._subscribe()
+        self.last_sample: float | None = None  # s (monotonic) of the last sample taken
+
+    def _subscribe(self):
+        return self.node.create_subscription(self.msg_type, self.topic, lambda msg: None, NEWEST)
+
+    def take(self):
+        """The newest unread sample: (msg, when it was received, s on time.time()) or None."""
+        with self.subscription.handle:
+            taken = self.subscription.handle.take_message(self.msg_type, False)
+        if taken is None:
+            return None
+        self.last_sample = time.monotonic()
+        msg, info = taken
+        received = (info or {}).get("received_timestamp") or 0
+        return msg, received * 1e-9 if received > 0 else time.time()
+
+    def silent_for(self) -> float:
+        """s since the last sample (0 before the first: a stream not yet there is not lost)."""
+        return 0.0 if self.last_sample is None else time.monotonic() - self.last_sample
+
+    def resubscribe(self) -> None:
+        self.node.destroy_subscription(self.subscription)
+        self.subscription = self._subscribe()
+        self.last_sample = time.monotonic()  # the next try after another quiet period

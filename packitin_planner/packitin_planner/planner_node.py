@@ -129,7 +129,7 @@ class PlannerNode(Node):
         self._rollout = mujoco.rollout.Rollout(nthread=int(self.params["threads"]))
 
         planning = MutuallyExclusiveCallbackGroup()  # one plan at a time: planners are stateful
-        inputs = MutuallyExclusiveCallbackGroup()  # states keep arriving while a plan runs
+        inputs = MutuallyExclusiveCallbackGroup()  # a new /scene may come while a plan runs
         self.state_topic = STATE_TOPICS[self.params["state_source"]]
         # The object states (60 Hz and more) are taken when a plan is asked for, not
         # delivered: their callbacks cost this idle node a tenth of a core in a benchmark.

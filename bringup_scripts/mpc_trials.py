@@ -121,18 +121,24 @@ class MocapThroughEstimator:
         self.mocap, self.joints = Rate(mocap_rate), Rate(joint_rate)
 
     def observe(self, e) -> None:
-        t, w = e.time, e.world
-        if self.joints.due(t):
-            q, qd, _ = e.joint_state()
-            self.estimator.add_joint_state(t, q, qd)
-        if self.mocap.due(t):
-            for name in self.estimator.names:
-                self.estimator.add_measurement(t, name, *w.object_pose(name))
+        if self.joints.due(e.time):
+            self._send_joints(e)
+        if self.mocap.due(e.time):
+            self._send_frame(e)
+
+    def _send_joints(self, e) -> None:
+        q, qd, _ = e.joint_state()
+        self.estimator.add_joint_state(e.time, q, qd)
+
+    def _send_frame(self, e) -> None:
+        for name in self.estimator.names:
+            self.estimator.add_measurement(e.time, name, *e.world.object_pose(name))
 
     def measure(self, e):
-        # The lockstep hardware sends a frame of the moment it waits at, as here.
-        self.mocap.next = self.joints.next = 0.0
-        self.observe(e)
+        # The lockstep hardware sends the state of the moment it waits at besides its schedule
+        # (a stamp the estimator already has is ignored).
+        self._send_joints(e)
+        self._send_frame(e)
         objects, velocities = {}, {}
         for estimate in self.estimator.update(e.time):
             objects[estimate.name] = (estimate.pos, estimate.quat)

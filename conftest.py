@@ -121,10 +121,10 @@ def in_process_graph():
 class ProcessGraph:
     """Node processes in a ROS domain of their own, and the test's in-process side of it."""
 
-    def __init__(self, log_dir: Path):
+    def __init__(self, log_dir: Path, own_participant_ids: bool = False):
         self.domain_id = ros_isolation.random_domain_id()
         self.env = ros_isolation.isolated_ros_env(domain_id=self.domain_id)
-        self.processes = ros_isolation.NodeProcesses(self.env, log_dir)
+        self.processes = ros_isolation.NodeProcesses(self.env, log_dir, own_participant_ids)
         self.local = InProcessGraph(_init_context(self.domain_id))
 
     def start(self, name: str, argv: list[str]):

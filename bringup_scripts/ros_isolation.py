@@ -66,25 +66,56 @@ def join_graph_locally() -> int:
     return int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
 
 
+# A DDS participant id of its own for each process (see NodeProcesses): a Fast DDS XML profile.
+PARTICIPANT_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="packitin_process" is_default_profile="true">
+    <rtps><participantID>{participant_id}</participantID></rtps>
+  </participant>
+</profiles>
+"""
+FIRST_OWN_PARTICIPANT = 10  # above the ids Fast DDS hands out itself (lowest free from 0)
+LAST_OWN_PARTICIPANT = 53   # ports 7400 + 250 domain + 11 + 2 id stay under 32768 (domain <= 101)
+
+
 class NodeProcesses:
     """Node processes started in their own process groups, all stopped by stop_all().
 
     Each process writes its output to <log_dir>/<name>.log. Use as a context manager so the
     processes are killed even when the caller fails.
+
+    own_participant_ids: once a process of the group was stopped, give every process started
+    a DDS participant id no process had before. Fast DDS would give it the lowest free id, the
+    stopped one's, and so that one's shared-memory port, which after a SIGKILL can stay deaf to
+    some writers (eProsima/Fast-DDS#2057, #5469): where processes are killed and started again.
+    The processes started before keep Fast DDS's own ids.
     """
 
-    def __init__(self, env: dict, log_dir: Path):
+    def __init__(self, env: dict, log_dir: Path, own_participant_ids: bool = False):
         self.env = env
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._procs: dict[str, subprocess.Popen] = {}
+        self._next_participant = FIRST_OWN_PARTICIPANT if own_participant_ids else None
+        self._stopped_any = False
+
+    def _participant_env(self) -> dict:
+        if self._next_participant is None or not self._stopped_any:
+            return {}
+        if self._next_participant > LAST_OWN_PARTICIPANT:
+            raise RuntimeError("this process group has used up its DDS participant ids")
+        profile = self.log_dir / f"participant_{self._next_participant}.xml"
+        profile.write_text(PARTICIPANT_PROFILE.format(participant_id=self._next_participant))
+        self._next_participant += 1
+        return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(profile)}
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         if name in self._procs:
             raise ValueError(f"a process named {name!r} is already running")
+        env = self.env | self._participant_env()
         log = open(self.log_dir / f"{name}.log", "wb")
         proc = subprocess.Popen(
-            argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            argv, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,  # own process group: children die with it
             preexec_fn=functools.partial(_prepare_child, os.getpid()))
         log.close()
@@ -107,6 +138,7 @@ class NodeProcesses:
     def stop(self, name: str, sig: int = signal.SIGINT, timeout: float = 5.0) -> int | None:
         """Stop one process: sig first (SIGINT lets rclpy shut down), then SIGKILL."""
         proc = self._procs.pop(name)
+        self._stopped_any = True
         if proc.poll() is None:
             _signal_group(proc, sig)
             try:

@@ -193,7 +193,9 @@ class FaultGraph:
     """The graph's four nodes as processes, each of which can be killed, frozen and restarted."""
 
     def __init__(self, log_dir, overrides: dict | None = None):
-        self.graph = ProcessGraph(log_dir)
+        # Processes are killed and started again here: those started after a kill get DDS
+        # participant ids of their own (see NodeProcesses).
+        self.graph = ProcessGraph(log_dir, own_participant_ids=True)
         self.overrides = overrides or OVERRIDES
         self.specs = {spec.name: spec for spec in graph.NODES}
         self.restarts: dict[str, int] = {}

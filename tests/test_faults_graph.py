@@ -198,7 +198,8 @@ def test_planner_killed_the_run_goes_on_and_a_restarted_planner_answers(g):
                 break
         except TimeoutError:
             pass
-        assert time.monotonic() < deadline, "the restarted planner never answered"
+        assert time.monotonic() < deadline, ("the restarted planner never answered; its log:\n"
+                                             + g.processes.log_text("planner")[-3000:])
         time.sleep(0.3)
     assert response.success, response.message
     assert response.samples_evaluated == 16 and response.pack_pose.header.frame_id == "world"
@@ -255,8 +256,12 @@ def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
     g.freeze("mpc", 0.5)  # every MPC thread stops mid-cycle: a 500 ms overrun, seen from outside
     t_thaw = w.sim_time
     w.local.wait_for(lambda: len(w.plans_since(t_thaw)) >= 3, 60.0, "plans after the overrun")
-    last = [m for t, m in list(w.trajectories) if t <= t_freeze and len(m.points) > 1][-1]
-    planned = np.array([p.positions for p in last.points])
+    # What the hardware may follow in the window: the last plan stamped before the freeze and
+    # any stamped in it (published as the MPC stopped: the watcher can get it after t_freeze).
+    plans = [m for _, m in list(w.trajectories) if len(m.points) > 1 and _stamp(m) <= t_thaw]
+    before = [m for m in plans if _stamp(m) <= t_freeze][-1:]
+    followed = before + [m for m in plans if _stamp(m) > t_freeze]
+    planned = np.array([p.positions for m in followed for p in m.points])
     low, high = planned.min(axis=0), planned.max(axis=0)
     during = w.joints_between(t_freeze, t_thaw)
     assert len(during) > 10

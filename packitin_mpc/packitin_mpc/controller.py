@@ -269,7 +269,6 @@ class ClosedLoop:
                              float(np.mean(iteration_times)) if iteration_times else math.nan,
                              float(np.max(forces)) if forces else 0.0)
 
-
     def _command(self, plan: Plan) -> None:
         e = self.emulator
         e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))

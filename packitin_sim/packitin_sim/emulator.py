@@ -120,10 +120,13 @@ class Emulator:
     def _take_due_commands(self) -> None:
         delay = self.config.command_delay
         now = self.time + 1e-9
-        due = [tr for tr in self._pending if delay <= 0 or tr.start_time + delay <= now]
+        due, waiting = [], []
+        for trajectory in self._pending:
+            (due if delay <= 0 or trajectory.start_time + delay <= now else waiting).append(
+                trajectory)
         if not due:
             return
-        self._pending = [tr for tr in self._pending if all(tr is not d for d in due)]
+        self._pending = waiting
         self.trajectory = due[-1]  # the latest to arrive of those due
         self.last_command_time = self.time
         self._hold = None

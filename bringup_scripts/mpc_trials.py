@@ -91,6 +91,10 @@ def mpc_options(overrides: list[str], threads: int) -> MPCOptions:
     return dataclasses.replace(options, thresholds=thresholds)
 
 
+# The benchmark's settling burst before it plans (trial.TrialRunner.SETTLE_STEPS, 1 ms steps).
+SETTLE_STEPS = 500
+
+
 def planner_settings(overrides: list[str]) -> PlannerSettings:
     """PlannerSettings with `name=value` overrides (numbers)."""
     settings = PlannerSettings()
@@ -150,12 +154,17 @@ def run_scene(job: dict) -> dict:
     seed = job["seed"]
     wall = time.perf_counter()
     scene = generate_scene(seed)
+    plan_seed = seed if job["plan_seed"] == "scene" else int(job["plan_seed"])
     with PlacementPlanner(scene, planner_settings(job["planner_set"])) as planner:
-        placement = planner.plan(seed=job["plan_seed"])
-        pack, G = placement.pack_pos, list(placement.collision_objects)
         world = World(scene, WorldOptions(held_mode=job["held_mode"]))
         limit = job["force_limit"] if job["force_limit"] > 0 else math.inf
         emulator = Emulator(world, ControllerConfig(force_limit=limit))
+        poses = None  # the generated scene's
+        if job["plan_from"] == "settled":  # as the benchmark's trials: after the settling burst
+            emulator.step(SETTLE_STEPS)
+            poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
+        placement = planner.plan(poses, seed=plan_seed)
+        pack, G = placement.pack_pos, list(placement.collision_objects)
         weights = load_weights(job["weights"]) if job["weights"] else None
         mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"]), weights)
 
@@ -172,7 +181,7 @@ def run_scene(job: dict) -> dict:
             if len(replans) < job["replans"] and mpc.task.stalls > 0:
                 # The INSERT stalled: plan again from where the objects are now.
                 poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
-                again = planner.plan(poses, seed=job["plan_seed"] + len(replans) + 1)
+                again = planner.plan(poses, seed=plan_seed + len(replans) + 1)
                 set_goal(again, mpc.task.retries if job["replan_as_retry"] else 0)
                 pack, G = again.pack_pos, list(again.collision_objects)
                 replans.append((round(e.time, 3), np.round(pack, 4).tolist(), G))
@@ -226,7 +235,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="MPC packing trials on generated scenes.")
     parser.add_argument("--seeds", default="", help="scene seeds, e.g. 0-3,7")
     parser.add_argument("--scenes", type=int, default=4, help="seeds 0..N-1 (without --seeds)")
-    parser.add_argument("--plan-seed", type=int, default=0, help="placement planner seed")
+    parser.add_argument("--plan-seed", default="0",
+                        help="placement planner seed, or 'scene': the scene's seed (as "
+                             "run_benchmark.py's trials plan)")
+    parser.add_argument("--plan-from", choices=["scene", "settled"], default="scene",
+                        help="plan from the generated poses, or from the poses after the "
+                             "benchmark's settling burst (0.5 s, the arm holding)")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of sim time")
     parser.add_argument("--held-mode", default="rigid", choices=["rigid", "suction"])
     parser.add_argument("--force-limit", type=float, default=0.0,
@@ -260,6 +274,9 @@ def main() -> None:
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(args.scenes))
     if not seeds or args.jobs < 1 or not 0.001 <= args.cycle <= 1.0:
         raise SystemExit("mpc_trials: no seeds, --jobs < 1, or --cycle outside [0.001, 1] s")
+    if args.plan_seed != "scene" and not args.plan_seed.lstrip("-").isdigit():
+        raise SystemExit(f"mpc_trials: --plan-seed must be an integer or 'scene', "
+                         f"got {args.plan_seed!r}")
     mpc_options(args.set, 1)  # bad overrides fail before any work
     planner_settings(args.planner_set)
     threads = args.threads or max(1, 2 // args.jobs)
@@ -268,7 +285,8 @@ def main() -> None:
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
                  replans=args.replans, replan_as_retry=args.replan_as_retry,
-                 delayed=args.plan_delay == "cycle", objects=args.objects)
+                 delayed=args.plan_delay == "cycle", objects=args.objects,
+                 plan_from=args.plan_from)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -308,7 +326,7 @@ def main() -> None:
                "weights": args.weights or "default",
                "goal_yaw": not args.no_yaw, "replans": args.replans,
                "replan_as_retry": args.replan_as_retry, "plan_delay": args.plan_delay,
-               "objects": args.objects,
+               "objects": args.objects, "plan_seed": args.plan_seed, "plan_from": args.plan_from,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

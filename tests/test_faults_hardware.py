@@ -18,7 +18,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from packitin_msgs.msg import RobotStatus, TaskStatus
-from packitin_msgs.srv import PlanPlacement
+from packitin_msgs.srv import PlanPlacement, ResetScene
 from packitin_sim import panda
 from packitin_sim.catalogue import ObjectSpec, load_catalogue
 from packitin_sim.hardware_node import HardwareNode
@@ -135,6 +135,26 @@ def test_a_plan_stamped_longer_ago_than_the_command_timeout_is_refused(hardware)
     watch.local.wait_for(lambda: watch.joints[-1][1][6] - HOME[6] > 0.05, 30.0,
                          "the fresh plan to be tracked")
     assert node._rejections == 1 and watch.sim_time > t1
+
+
+def test_a_plan_stamped_before_a_scene_reset_does_not_move_the_arm_in_the_new_scene(hardware):
+    node, watch, publisher = hardware
+    target = HOME + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
+    watch.local.wait_for(lambda: watch.sim_time > 0.5, 30.0, "0.5 s of sim time")
+    reset = watch.node.create_client(ResetScene, "/hardware/reset")
+    response = watch.local.call(reset, ResetScene.Request(seed=1), 30.0)
+    assert response.success, response.message
+    began = node.scene_start
+    # Within the command timeout of the new scene's time, but made for the scene before it.
+    publisher.publish(trajectory([(0.0, HOME), (0.2, target)], stamp=began - 0.01))
+    watch.local.wait_for(lambda: node._rejections == 1, 30.0, "the earlier scene's plan refused")
+    watch.wait_sim(0.3)
+    assert np.abs(watch.joints[-1][1] - HOME).max() < 2e-3
+    # Stamped in the new scene, the same plan is followed.
+    publisher.publish(trajectory([(0.0, HOME), (0.2, target)], stamp=node.emulator.time))
+    watch.local.wait_for(lambda: watch.joints[-1][1][6] - HOME[6] > 0.05, 30.0,
+                         "the new scene's plan to be tracked")
+    assert node._rejections == 1
 
 
 def test_the_mocap_blackout_switch_invalidates_every_body_until_switched_off(hardware):

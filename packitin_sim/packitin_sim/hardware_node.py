@@ -229,6 +229,7 @@ class HardwareNode(Node):
             "status_rate")}
         self.frame_number = 0
         self.last_command_stamp = previous_time
+        self.scene_start = previous_time  # s: commands stamped earlier were for another scene
         self._prepare_messages()
         release_freed_memory()  # the previous scene's world and emulator are gone
 
@@ -408,6 +409,12 @@ class HardwareNode(Node):
                 # A plan stamped longer ago than the command timeout (an overrunning planner)
                 # was made for a state the robot has left: following it would jump ahead.
                 age = now - start
+                if start < self.scene_start:
+                    # A plan of the previous scene still in flight when the scene was reset
+                    # would otherwise move the arm while the new scene settles.
+                    raise TrajectoryError(
+                        f"stamped {start:.3f} s, before the current scene began at "
+                        f"{self.scene_start:.3f} s")
                 if age > self.emulator.config.command_timeout:
                     raise TrajectoryError(
                         f"stale: stamped {age:.3f} s ago, more than controller.command_timeout")

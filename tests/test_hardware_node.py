@@ -237,6 +237,25 @@ def test_lockstep_waits_for_commands(in_process_graph):
     assert probe.sim_time() == pytest.approx(0.1, abs=2e-3)
 
 
+def test_in_lockstep_a_reset_scene_stays_at_its_start_until_commanded(in_process_graph):
+    node = in_process_graph.add(HardwareNode(
+        context=in_process_graph.context,
+        parameter_overrides=[Parameter("mode", value="lockstep"),
+                             Parameter("lockstep_lead", value=0.05)]))
+    probe = Probe(in_process_graph)
+    probe.wait("/clock")
+    time.sleep(0.5)  # the start-up scene runs its lead
+    response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(seed=5))
+    assert response.success, response.message
+    began = node.scene_start
+    time.sleep(1.0)
+    # No command is for the new scene: its physics has not run on (it used to run the lead).
+    assert node.emulator.time == pytest.approx(began, abs=1e-9)
+    stepped = probe.call(StepSimulation, "/hardware/step", StepSimulation.Request(steps=10))
+    assert not stepped.success  # not paused: stepping is refused, nothing moved
+    assert node.emulator.time == pytest.approx(began, abs=1e-9)
+
+
 def test_with_a_command_delay_each_command_acts_a_lead_after_its_stamp(in_process_graph):
     in_process_graph.add(HardwareNode(
         context=in_process_graph.context,

@@ -217,7 +217,8 @@ class HardwareNode(Node):
         occluders = [*world.robot_body_names, world.held_name]
         # Sim time goes on across scenes: /clock never jumps back, which would stall every
         # sim-time timer in the graph until time caught up again.
-        previous_time = self.emulator.time if getattr(self, "emulator", None) else 0.0
+        reset = getattr(self, "emulator", None) is not None
+        previous_time = self.emulator.time if reset else 0.0
         self.scene, self.scene_source = scene, source_file
         self.world, self.emulator = world, Emulator(world, config)
         world.data.time = previous_time
@@ -228,8 +229,12 @@ class HardwareNode(Node):
             "joint_state_rate", "clock_rate", "wrench_rate", "mocap_rate", "ground_truth_rate",
             "status_rate")}
         self.frame_number = 0
-        self.last_command_stamp = previous_time
-        self.scene_start = previous_time  # s: commands stamped earlier were for another scene
+        # Lockstep: after a reset, no command is for this scene yet, so physics stays at its
+        # start until one comes or it is stepped (it used to run lockstep_lead on, for as many
+        # steps as it managed before a caller's pause: the settled scene differed by microns).
+        lead = float(prm["lockstep_lead"]) if reset else 0.0
+        self.last_command_stamp = previous_time - lead
+        self.scene_start = previous_time  # s: commands stamped up to it were for another scene
         self._prepare_messages()
         release_freed_memory()  # the previous scene's world and emulator are gone
 
@@ -409,11 +414,11 @@ class HardwareNode(Node):
                 # A plan stamped longer ago than the command timeout (an overrunning planner)
                 # was made for a state the robot has left: following it would jump ahead.
                 age = now - start
-                if start < self.scene_start:
-                    # A plan of the previous scene still in flight when the scene was reset
-                    # would otherwise move the arm while the new scene settles.
+                if start <= self.scene_start + 1e-6:
+                    # Made from a state of the previous scene (up to the moment of the reset)
+                    # and still in flight then: it would move the arm while the new one settles.
                     raise TrajectoryError(
-                        f"stamped {start:.3f} s, before the current scene began at "
+                        f"stamped {start:.3f} s, not after the current scene began at "
                         f"{self.scene_start:.3f} s")
                 if age > self.emulator.config.command_timeout:
                     raise TrajectoryError(
@@ -444,6 +449,7 @@ class HardwareNode(Node):
             return response
         response.success = True
         response.message = f"scene {scene.scene_id} loaded"
+        self.get_logger().info(f"reset to scene {scene.scene_id} at t={self.scene_start:.3f} s")
         response.scene = scene_description(scene, request.scene_file)
         return response
 

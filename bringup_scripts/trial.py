@@ -147,6 +147,8 @@ class TrialRunner:
         self.step_client = n.create_client(StepSimulation, "/hardware/step")
         self.action = ActionClient(n, PackObject, "/pack_object")
         self._estimates_since_reset = 0
+        self._estimate_stamp = -math.inf  # s (sim time) of the newest estimate
+        self._estimate_frame = -math.inf  # s of the newest mocap frame in it
         self._thread = threading.Thread(target=self._spin, name="trial_spin", daemon=True)
         self._thread.start()
 
@@ -199,8 +201,12 @@ class TrialRunner:
     def _on_estimate(self, msg) -> None:
         with self._lock:
             self._estimates_since_reset += 1
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            self._estimate_stamp = stamp
+            # The newest mocap frame in it: its joint states may come before that frame.
+            self._estimate_frame = stamp - min((s.time_since_seen for s in msg.objects),
+                                               default=math.inf)
             if self._metrics is not None:
-                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
                 predicted = {s.name for s in msg.objects if s.source == s.SOURCE_PREDICTED}
                 self._metrics.add_estimate(stamp, self._poses(msg), predicted)
 
@@ -253,27 +259,48 @@ class TrialRunner:
         self._wait(lambda: {"estimator", "mpc", "planner"} <= {
             i.node_name for i in self.node.get_subscriptions_info_by_topic("/clock")},
             timeout, "the graph's subscriptions to /clock")
+        # The planner plans from the estimate of the burst's last moment (its mocap frame), the
+        # same in every run, not from whichever estimate of a scene still settling by microns
+        # happens to be the newest when it is asked. (The lockstep hardware does not move on
+        # from there until the MPC commands it.)
         for _ in range(3):  # discovery may still be under way: settle again if nothing came
-            self.step(self.SETTLE_STEPS, timeout)
+            settled = self.step(self.SETTLE_STEPS, timeout)
+            settled_estimate = lambda t=settled: (self._estimates_since_reset >= 3  # noqa: E731
+                                                  and self._estimate_stamp >= t - 1e-6)
             try:
-                self._wait(lambda: self._estimates_since_reset >= 3, 10.0, "object estimates")
-                return self.scene
+                self._wait(settled_estimate, 10.0, "object estimates of the settled scene")
             except TrialError:
-                continue
+                if self._estimates_since_reset == 0:
+                    continue  # nothing heard at all: settle again
+                try:  # estimates come, only slowly: settling again would change the scene
+                    self._wait(settled_estimate, 20.0, "object estimates of the settled scene")
+                except TrialError:
+                    continue
+            try:  # ... and of its last mocap frame (none if every body is hidden)
+                self._wait(lambda t=settled: self._estimate_frame >= t - 1e-6, 2.0,
+                           "an estimate of the settled scene's last mocap frame")
+            except TrialError:
+                pass
+            return self.scene
         raise TrialError("no object estimates after settling the new scene three times")
 
-    def step(self, steps: int, timeout: float = 60.0) -> None:
-        """Advance the hardware's physics by `steps` steps (paused meanwhile)."""
+    def step(self, steps: int, timeout: float = 60.0) -> float:
+        """Advance the hardware's physics by `steps` steps (paused meanwhile); the sim time it
+        reached."""
         from std_srvs.srv import SetBool
 
         from packitin_msgs.srv import StepSimulation
 
+        reached = math.nan
         for request, client in ((SetBool.Request(data=True), self.pause_client),
                                 (StepSimulation.Request(steps=int(steps)), self.step_client),
                                 (SetBool.Request(data=False), self.pause_client)):
             response = self._call(client, request, timeout)
             if not response.success:
                 raise TrialError(f"{client.srv_name} refused: {response.message}")
+            if isinstance(response, StepSimulation.Response):
+                reached = response.sim_time.sec + response.sim_time.nanosec * 1e-9
+        return reached
 
     # s: how long a node may take to catch up (take in a new /scene, receive its first joint
     # and object states) before its refusal counts

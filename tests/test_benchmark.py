@@ -72,12 +72,10 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
     assert sorted(json.loads(line)["trial"] for line in lines) == list(range(6))
 
 
-@pytest.mark.xfail(strict=False, reason="the planner plans from the estimator's last estimate "
-                   "of the settled scene, which differs from run to run by a few micrometres "
-                   "(the estimate that happens to be last in the settling burst, 0.53-0.56 s "
-                   "in), and the planner's choice can turn on that: once 1.6 degrees of yaw "
-                   "apart; earlier, once an Uninformed Pose outcome")
 def test_the_same_seed_gives_the_same_trials(two_runs):
+    # The planner's choice turns on microns of its input (once 1.6 degrees of yaw, once a
+    # lasting penetration apart), so this needs the settled scene bit for bit: a reset scene
+    # that does not run on by itself in lockstep, and the estimate of its last mocap frame.
     (a, _), (b, _) = two_runs
     first = json.loads((a / "results.json").read_text())["trials"]
     second = json.loads((b / "results.json").read_text())["trials"]

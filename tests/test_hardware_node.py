@@ -237,7 +237,7 @@ def test_lockstep_waits_for_commands(in_process_graph):
     assert probe.sim_time() == pytest.approx(0.1, abs=2e-3)
 
 
-def test_in_lockstep_a_reset_scene_stays_at_its_start_until_commanded(in_process_graph):
+def test_in_lockstep_a_reset_scene_runs_exactly_its_lead_until_commanded(in_process_graph):
     node = in_process_graph.add(HardwareNode(
         context=in_process_graph.context,
         parameter_overrides=[Parameter("mode", value="lockstep"),
@@ -248,12 +248,13 @@ def test_in_lockstep_a_reset_scene_stays_at_its_start_until_commanded(in_process
     response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(seed=5))
     assert response.success, response.message
     began = node.scene_start
+    # The lead, run within the reset (not as far as the physics thread got before a pause).
+    assert node.emulator.time == pytest.approx(began + 0.05, abs=1e-9)
     time.sleep(1.0)
-    # No command is for the new scene: its physics has not run on (it used to run the lead).
-    assert node.emulator.time == pytest.approx(began, abs=1e-9)
+    assert node.emulator.time == pytest.approx(began + 0.05, abs=1e-9)  # no command: no more
     stepped = probe.call(StepSimulation, "/hardware/step", StepSimulation.Request(steps=10))
     assert not stepped.success  # not paused: stepping is refused, nothing moved
-    assert node.emulator.time == pytest.approx(began, abs=1e-9)
+    assert node.emulator.time == pytest.approx(began + 0.05, abs=1e-9)
 
 
 def test_with_a_command_delay_each_command_acts_a_lead_after_its_stamp(in_process_graph):

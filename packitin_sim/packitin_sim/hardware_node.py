@@ -217,8 +217,7 @@ class HardwareNode(Node):
         occluders = [*world.robot_body_names, world.held_name]
         # Sim time goes on across scenes: /clock never jumps back, which would stall every
         # sim-time timer in the graph until time caught up again.
-        reset = getattr(self, "emulator", None) is not None
-        previous_time = self.emulator.time if reset else 0.0
+        previous_time = self.emulator.time if getattr(self, "emulator", None) else 0.0
         self.scene, self.scene_source = scene, source_file
         self.world, self.emulator = world, Emulator(world, config)
         world.data.time = previous_time
@@ -229,11 +228,7 @@ class HardwareNode(Node):
             "joint_state_rate", "clock_rate", "wrench_rate", "mocap_rate", "ground_truth_rate",
             "status_rate")}
         self.frame_number = 0
-        # Lockstep: after a reset, no command is for this scene yet, so physics stays at its
-        # start until one comes or it is stepped (it used to run lockstep_lead on, for as many
-        # steps as it managed before a caller's pause: the settled scene differed by microns).
-        lead = float(prm["lockstep_lead"]) if reset else 0.0
-        self.last_command_stamp = previous_time - lead
+        self.last_command_stamp = previous_time
         self.scene_start = previous_time  # s: commands stamped up to it were for another scene
         self._prepare_messages()
         release_freed_memory()  # the previous scene's world and emulator are gone
@@ -263,7 +258,9 @@ class HardwareNode(Node):
                 t = emulator.time
                 blocked = self.paused and self.pending_steps == 0
                 if self.params["mode"] == "lockstep" and not self.paused:
-                    blocked = t >= self.last_command_stamp + float(self.params["lockstep_lead"])
+                    # (1e-9: the lead's steps summed may fall short of it by a rounding)
+                    blocked = t >= self.last_command_stamp + float(
+                        self.params["lockstep_lead"]) - 1e-9
                 if not blocked:
                     emulator.step()
                     if self.pending_steps > 0:
@@ -411,15 +408,15 @@ class HardwareNode(Node):
             start = stamp if stamp > 0 else now  # stamp 0: start now (as ros2_control does)
             try:
                 trajectory = self.emulator.validate(list(msg.joint_names), points, start)
-                # A plan stamped longer ago than the command timeout (an overrunning planner)
-                # was made for a state the robot has left: following it would jump ahead.
-                age = now - start
-                if start <= self.scene_start + 1e-6:
+                if stamp > 0 and start <= self.scene_start + 1e-6:
                     # Made from a state of the previous scene (up to the moment of the reset)
                     # and still in flight then: it would move the arm while the new one settles.
                     raise TrajectoryError(
                         f"stamped {start:.3f} s, not after the current scene began at "
                         f"{self.scene_start:.3f} s")
+                # A plan stamped longer ago than the command timeout (an overrunning planner)
+                # was made for a state the robot has left: following it would jump ahead.
+                age = now - start
                 if age > self.emulator.config.command_timeout:
                     raise TrajectoryError(
                         f"stale: stamped {age:.3f} s ago, more than controller.command_timeout")
@@ -442,6 +439,14 @@ class HardwareNode(Node):
                 scene = generate_scene(int(request.seed), self._catalogue())
             with self._lock:
                 self._load_scene(scene, request.scene_file)
+                if self.params["mode"] == "lockstep" and not self.paused:
+                    # The lead a new scene may run before its first command, run here in one
+                    # go: left to the physics thread, it ran as many of those steps as it
+                    # managed before a caller's pause, and the settled scene differed by
+                    # microns from run to run.
+                    steps = int(round(float(self.params["lockstep_lead"])
+                                      / self.world.model.opt.timestep))
+                    self.emulator.step(steps)
                 self._publish_scene()
         except (OSError, ValueError, KeyError, RuntimeError) as error:
             response.success = False

@@ -45,6 +45,7 @@ import ros_isolation  # noqa: E402
 ros_isolation.isolate_this_process()
 
 import numpy as np  # noqa: E402
+from trial import TrialRunner  # noqa: E402  (ROS-free to import)
 
 from packitin_estimator.physics_estimator import PhysicsEstimator  # noqa: E402
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
@@ -89,10 +90,6 @@ def mpc_options(overrides: list[str], threads: int) -> MPCOptions:
         else:
             options = dataclasses.replace(options, **{name: parsed})
     return dataclasses.replace(options, thresholds=thresholds)
-
-
-# The benchmark's settling burst before it plans (trial.TrialRunner.SETTLE_STEPS, 1 ms steps).
-SETTLE_STEPS = 500
 
 
 def planner_settings(overrides: list[str]) -> PlannerSettings:
@@ -161,7 +158,7 @@ def run_scene(job: dict) -> dict:
         emulator = Emulator(world, ControllerConfig(force_limit=limit))
         poses = None  # the generated scene's
         if job["plan_from"] == "settled":  # as the benchmark's trials: after the settling burst
-            emulator.step(SETTLE_STEPS)
+            emulator.step(TrialRunner.SETTLE_STEPS)
             poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
         placement = planner.plan(poses, seed=plan_seed)
         pack, G = placement.pack_pos, list(placement.collision_objects)

@@ -44,6 +44,7 @@ from packitin_sim.ros_util import (
     LatchedSubscription,
     PolledStream,
     declare,
+    from_time,
     run_node,
     set_pose,
     to_pose,
@@ -289,8 +290,7 @@ class PlannerNode(Node):
             settle_steps=int(request.settle_steps) or None, seed=int(request.seed),
             strategy=strategy)
         age = time.time() - received
-        stamp = state.header.stamp.sec + state.header.stamp.nanosec * 1e-9
-        result.notes.append(f"from the object states of t={stamp:.3f} s")
+        result.notes.append(f"from the object states of t={from_time(state.header.stamp):.3f} s")
         if age > 1.0:
             result.notes.append(f"planned from a state received {age:.1f} s ago")
         return result, planner, state.header.frame_id or DEFAULT_FRAME, scene.scene_id

@@ -162,7 +162,9 @@ def test_the_mocap_blackout_switch_invalidates_every_body_until_switched_off(har
     watch.local.wait_for(lambda: watch.frames and all(watch.frames[-1][1]), 30.0,
                          "frames with every body valid")
     watch.set_blackout(True)
-    t_on = watch.wait_sim(0.05)
+    # The hardware's own time once the switch answered, not the watch's: the watch's /clock can
+    # lag by more than a frame on a loaded host, and frames before the switch are valid.
+    t_on = node.emulator.time
     poses = [(b.pose.position.x, b.pose.position.y) for b in node._mocap_msg.bodies]
     watch.wait_sim(0.5)
     # 60 frames in 0.5 s of sim time, on a best-effort topic: loaded hosts delivered 4 and 12
@@ -174,7 +176,7 @@ def test_the_mocap_blackout_switch_invalidates_every_body_until_switched_off(har
     # The poses stay the last reported ones, as a lost body's do.
     assert [(b.pose.position.x, b.pose.position.y) for b in node._mocap_msg.bodies] == poses
     watch.set_blackout(False)
-    t_back = watch.wait_sim(0.05)
+    t_back = node.emulator.time
     watch.local.wait_for(lambda: any(t > t_back and all(valid)
                                      for t, valid in list(watch.frames)), 30.0,
                          "every body valid again")

@@ -237,6 +237,29 @@ def test_lockstep_waits_for_commands(in_process_graph):
     assert probe.sim_time() == pytest.approx(0.1, abs=2e-3)
 
 
+def test_a_hardware_waiting_in_lockstep_republishes_the_same_noisy_mocap_frame(in_process_graph):
+    """Republishing a new reading while waiting would draw new noise, and the noise of every
+    later frame would depend on how long the hardware waited (wall time)."""
+    in_process_graph.add(HardwareNode(
+        context=in_process_graph.context,
+        parameter_overrides=[Parameter("mode", value="lockstep"),
+                             Parameter("lockstep_lead", value=0.05),
+                             Parameter("mocap.occlusion", value=False),
+                             Parameter("mocap.position_noise", value=0.002)]))
+    frames = []
+    node = in_process_graph.create_node("frame_probe")
+    node.create_subscription(MocapFrame, "/mocap/frames", frames.append, 50)
+    in_process_graph.wait_for(
+        lambda: sum(f.header.stamp.nanosec >= 49_000_000 for f in frames) >= 4, 20.0,
+        "four frames of the wait point (republished at 10 Hz)")
+    waiting = [f for f in list(frames) if f.header.stamp.nanosec >= 49_000_000]
+    assert len({(f.header.stamp.sec, f.header.stamp.nanosec) for f in waiting}) == 1
+    assert len({f.frame_number for f in waiting}) == 1
+    poses = {tuple((b.pose.position.x, b.pose.position.y, b.pose.position.z) for b in f.bodies)
+             for f in waiting}
+    assert len(poses) == 1, "a republished frame drew new noise"
+
+
 def test_in_lockstep_a_reset_scene_runs_exactly_its_lead_until_commanded(in_process_graph):
     node = in_process_graph.add(HardwareNode(
         context=in_process_graph.context,

@@ -328,6 +328,7 @@ class HardwareNode(Node):
         self._wrench_msg.header.frame_id = WORLD_FRAME
         self._mocap_msg = MocapFrame(bodies=[MocapBody(name=n) for n in self.mocap.names])
         self._mocap_msg.header.frame_id = WORLD_FRAME
+        self._mocap_moment: tuple[float, bool] | None = None  # (time, blackout) of that frame
         self._truth_msg = ObjectStateArray(objects=[
             ObjectState(name=n, source=ObjectState.SOURCE_OBSERVED) for n in self.mocap.names])
         self._truth_msg.header.frame_id = WORLD_FRAME
@@ -348,8 +349,15 @@ class HardwareNode(Node):
         self.pub_wrench.publish(msg)
 
     def _publish_mocap(self, t: float) -> None:
-        self.frame_number += 1
         msg = self._mocap_msg
+        moment = (t, self.mocap_blackout)
+        if moment == self._mocap_moment:
+            # Republished while waiting: the same frame again. A new reading would draw new
+            # noise, and the noise of every later frame would depend on how long it waited.
+            self.pub_mocap.publish(msg)
+            return
+        self._mocap_moment = moment
+        self.frame_number += 1
         msg.frame_number = self.frame_number
         set_stamp(msg.header.stamp, t)
         if self.mocap_blackout:  # the poses stay the last reported, as a lost body's do

@@ -12,7 +12,8 @@ optimiser state. Per iteration:
    pool starts on each knot as soon as the nominal rollout has reached it; each knot is
    differenced on a model of the robot and only the objects it touches there (the same
    derivatives: the others are outside the robot's constraint island);
-3. a backward pass with Levenberg-Marquardt regularisation on Q_uu;
+3. a backward pass with Levenberg-Marquardt regularisation on Q_uu, over the arm and the
+   objects the robot touches at some knot (the others are decoupled: the same gains);
 4. a line search over step sizes whose candidate controls follow the linearised feedback
    (u = u + a k + K dx, dx propagated by the interpolated A, B), rolled out one candidate per
    worker at a time from the largest step down; the best strictly better candidate of the
@@ -134,6 +135,7 @@ class ILQR:
         self.regularization = 1e-3
         self.current_cost = np.inf
         self._contact_knots = 0
+        self._coupled = np.arange(self.nx)  # reduced-state rows the backward pass needs
 
     # ---- interface -------------------------------------------------------------------------
     def reset_controls(self) -> None:
@@ -164,12 +166,8 @@ class ILQR:
         cost_before = self.cost.total(quantities, target)
 
         t0 = time.perf_counter()
-        keys = (("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
-                ("tip_force", panda.TIP_FORCE_SENSOR), ("held_xaxis", HELD_XAXIS_SENSOR))
-        jac_x = {key: Cx[:, self.sensor[name]] for key, name in keys}
-        jac_u = {key: Cu[:, self.sensor[name]] for key, name in keys}
-        l_x, l_u, l_xx, l_uu, l_ux = self.cost.derivatives(quantities, target, jac_x, jac_u)
-        k, K = self._backward(A, B, l_x, l_u, l_xx, l_uu, l_ux)
+        k, K = self._backward_coupled(A, B, *self._cost_derivatives(quantities, target, Cx, Cu))
+        self.K = K
         backward_time = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -248,9 +246,17 @@ class ILQR:
             q=qpos[:, w.arm_qpos], qd=qvel[:, w.arm_dof], objects_xy=objects, controls=U,
             held_xaxis=S[:, self.sensor[HELD_XAXIS_SENSOR]])
 
+    def _cost_derivatives(self, quantities: TrajectoryQuantities, target: TaskTarget, Cx, Cu):
+        """l_x, l_u, l_xx, l_uu, l_ux along the nominal trajectory, through the sensors' C, D."""
+        keys = (("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
+                ("tip_force", panda.TIP_FORCE_SENSOR), ("held_xaxis", HELD_XAXIS_SENSOR))
+        jac_x = {key: Cx[:, self.sensor[name]] for key, name in keys}
+        jac_u = {key: Cu[:, self.sensor[name]] for key, name in keys}
+        return self.cost.derivatives(quantities, target, jac_x, jac_u)
+
     def _fd_at(self, t: int, worker: int):
-        """A, B (reduced state) and C, D (sensors) at step t, forward differences, and whether
-        the robot touches an object there."""
+        """A, B (reduced state) and C, D (sensors) at step t, forward differences, and the
+        objects the robot touches there (directly or through other objects)."""
         m, d = self.model, self._datas[worker]
         mujoco.mj_setState(m, d, self.X[t], FULL_STATE)
         d.ctrl[:] = self.U[min(t, self.T - 1)]
@@ -262,7 +268,7 @@ class ILQR:
         touched = tuple(i for i in range(len(self._object_body_index)) if i not in untouched)
         A_r, B_r, C_r, D = self._fd_touched_part(d, worker, touched)
         self._quasi_static(A_r, B_r, untouched)
-        return A_r, B_r, C_r, D, bool(touched)
+        return A_r, B_r, C_r, D, touched
 
     def _part_world(self, touched: tuple[int, ...], worker: int):
         with self._part_lock:
@@ -415,8 +421,32 @@ class ILQR:
         B = self._over_controls([r[1] for r in results])
         C = self._over_states([r[2] for r in results])
         D = self._over_states([r[3] for r in results])
-        self._contact_knots = sum(r[4] for r in results)
+        self._contact_knots = sum(bool(r[4]) for r in results)
+        coupled = sorted({i for r in results for i in r[4]})
+        positions = np.r_[np.arange(self._n_arm),
+                          [self._n_arm + 3 * i + k for i in coupled for k in range(3)]]
+        self._coupled = np.r_[positions, self.nx // 2 + positions].astype(int)
         return A, B, C, D
+
+    def _backward_coupled(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):
+        """The backward pass over the arm and the objects the robot touches at some knot. An
+        object touched at no knot is decoupled from everything the controls act on: its rows
+        of A are "stays put" (_quasi_static), its columns in the other rows, its rows of B and
+        its sensor columns are zero (the knots' part models leave it out), and its only cost,
+        obstacle repulsion, is on its own position. Its block of the value function therefore
+        never reaches Q_u, Q_uu or Q_ux: leaving it out gives the same gains (its columns of K
+        are zero). In free motion that is 14 state rows instead of 44 (the backward pass 1.3x
+        faster); in a packed container a push usually reaches every object through their
+        contacts, and all 44 stay."""
+        keep = self._coupled
+        if keep.size == self.nx:
+            return self._backward(A, B, l_x, l_u, l_xx, l_uu, l_ux)
+        rows, cols = keep[:, None], keep[None, :]
+        k, K_kept = self._backward(A[:, rows, cols], B[:, keep], l_x[:, keep], l_u,
+                                   l_xx[:, rows, cols], l_uu, l_ux[:, :, keep])
+        K = np.zeros((self.T, self.nu, self.nx))
+        K[:, :, keep] = K_kept
+        return k, K
 
     def _backward(self, A, B, l_x, l_u, l_xx, l_uu, l_ux):
         """Gains k, K of the regularised Gauss-Newton backward pass. With H = (Q_uu + rI)^-1,
@@ -425,7 +455,7 @@ class ILQR:
         products per step instead of the 51x51 stacked ones (the recursion is bound by numpy's
         per-call overhead, so fewer calls is what counts). The gains are formed after the
         recursion, in one batched product."""
-        T, nx, nu = self.T, self.nx, self.nu
+        T, nx, nu = self.T, A.shape[1], self.nu
         F_T = np.concatenate([A, B], axis=2).transpose(0, 2, 1).copy()   # (T, nx + nu, nx)
         A_T, B_T = F_T[:, :nx], F_T[:, nx:]
         l_z = np.concatenate([l_x[:T], l_u], axis=1)
@@ -460,7 +490,6 @@ class ILQR:
             if ok and np.all(np.isfinite(V_x)) and np.all(np.isfinite(V_xx)):
                 k = -np.einsum("tij,tj->ti", H, Q_u_all)
                 K = -(H @ Q_ux_all)
-                self.K = K
                 return k, K
             self.regularization = min(1e8, max(1e-6, self.regularization * 10.0))
             if self.regularization >= 1e8:

@@ -277,14 +277,51 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
     for t in range(0, 101, 10):
         *part, touched = optimizer._fd_at(t, 0)
         full, untouched = whole_scene_derivatives(optimizer, t)
-        in_contact += touched
+        in_contact += bool(touched)
         assert untouched == [1] if touched else untouched == [0, 1]
+        assert touched == (() if untouched == [0, 1] else (0,))
         # In contact the two models' constraint solves agree to a few 1e-9 (relative), not
         # bit for bit.
         for name, a, b in zip("ABCD", part, full, strict=True):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * max(1.0, np.abs(b).max()),
                                        err_msg=f"{name} at step {t}, contact {touched}")
     assert in_contact >= 3
+    optimizer.close()
+
+
+def test_the_backward_pass_over_the_coupled_rows_gives_the_whole_states_gains():
+    """An object the robot touches at no knot is left out of the backward pass: the gains must
+    be those of the whole reduced state (its columns of K zero), here with the carton pressing
+    on one can while another stands apart, and in free motion (the arm alone)."""
+    catalogue = load_catalogue()
+    scene = upright_scene([(catalogue.get("tomato_can"), (0.52, -0.03)),
+                           (catalogue.get("soup_can"), (0.45, 0.12))])
+    mpc = pressing_on_the_can(scene, MPCOptions(threads=1))
+    optimizer = mpc.optimizer
+    n_arm, half = 7, optimizer.nx // 2
+    target = mpc.task.target()
+    for label, controls in (("contact", optimizer.U.copy()), ("free", np.zeros_like(optimizer.U))):
+        optimizer.U[:] = controls
+        if label == "free":  # the arm lifted clear of the cans
+            optimizer.X[0] = optimizer.full_state(World(scene, nominal_options(
+                task_sensors=True, object_joints="slide")).data)
+        A, B, C, D = optimizer._nominal_and_derivatives()
+        soup = n_arm + 3 + np.arange(3)
+        coupled = set(optimizer._coupled.tolist())
+        if label == "contact":
+            assert set(soup) & coupled == set() and n_arm in coupled, "the tin only is coupled"
+        else:
+            assert coupled == set(range(n_arm)) | set(range(half, half + n_arm))
+        quantities = optimizer._quantities(optimizer.X, optimizer.S, optimizer.U)
+        derivatives = optimizer._cost_derivatives(quantities, target, C, D)
+        regularization = optimizer.regularization
+        k, K = optimizer._backward_coupled(A, B, *derivatives)
+        optimizer.regularization = regularization
+        k_all, K_all = optimizer._backward(A, B, *derivatives)
+        np.testing.assert_allclose(k, k_all, rtol=0, atol=1e-9 * np.abs(k_all).max())
+        np.testing.assert_allclose(K, K_all, rtol=0, atol=1e-9 * np.abs(K_all).max())
+        left_out = sorted(set(range(optimizer.nx)) - coupled)
+        assert np.all(K[:, :, left_out] == 0.0)
     optimizer.close()
 
 

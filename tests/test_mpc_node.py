@@ -23,7 +23,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 import ros_isolation
 from packitin_mpc.controller import MPCOptions
-from packitin_mpc.mpc_node import MpcNode
+from packitin_mpc.mpc_node import MpcNode, pack_target
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
     MpcDiagnostics,
@@ -435,3 +435,18 @@ def test_a_stalled_insert_gets_a_new_placement_from_the_planner(in_process_graph
     assert list(client.statuses[-1].collision_objects) == list(result.collision_objects)
     print(f"new placement {np.round(new, 3).tolist()}, G {list(result.collision_objects)}: "
           f"success after {result.execution_time:.2f} s, distance {result.final_distance:.3f} m")
+
+
+def test_a_goal_and_a_new_placement_read_their_pack_pose_alike():
+    """Both go through pack_target: a yaw as given, none for an all-zero quaternion, and a
+    clear error for a non-finite one (a goal is rejected with it, a new placement not used)."""
+    pose = PoseStamped().pose
+    pose.position.x, pose.orientation.z, pose.orientation.w = 0.55, math.sin(0.3), math.cos(0.3)
+    position, quat = pack_target(pose)
+    assert position[0] == 0.55
+    np.testing.assert_allclose(quat, [math.cos(0.3), 0.0, 0.0, math.sin(0.3)])  # wxyz
+    pose.orientation.z = pose.orientation.w = 0.0
+    assert pack_target(pose)[1] is None
+    pose.orientation.x = math.nan
+    with pytest.raises(ValueError, match="not finite"):
+        pack_target(pose)

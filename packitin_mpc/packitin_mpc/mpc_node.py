@@ -195,6 +195,16 @@ def to_duration(seconds: float) -> Duration:
     return Duration(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
 
 
+def pack_target(pose: Pose) -> tuple[np.ndarray, np.ndarray | None]:
+    """Position and orientation (wxyz) of a pack pose, from a goal or a new placement alike.
+    The orientation's yaw is the planner's (G collides at it); an all-zero quaternion asks for
+    no yaw. Raises ValueError for a non-finite orientation."""
+    position, orientation = from_pose(pose)
+    if not np.all(np.isfinite(orientation)):
+        raise ValueError(f"the pack pose's orientation is not finite: {orientation.tolist()}")
+    return position, orientation if np.linalg.norm(orientation) > 1e-6 else None
+
+
 def default_weights_file() -> str:
     """The packaged weights: next to the sources (editable installs) or in share/."""
     if Path(costs.DEFAULT_WEIGHTS).is_file():
@@ -496,12 +506,10 @@ class MpcNode(Node):
             return self._reject("no joint state yet on /joint_states")
         if self.informed and self._objects.get() is None:
             return self._reject(f"no object states yet on {self.object_state_topic}")
-        position, orientation = from_pose(goal.pack_pose.pose)
-        if not np.all(np.isfinite(orientation)):
-            return self._reject(f"the pack pose's orientation is not finite: "
-                                f"{orientation.tolist()}")
-        # The pose's yaw is the planner's (G collides at it); an all-zero quaternion: no yaw.
-        orientation = orientation if np.linalg.norm(orientation) > 1e-6 else None
+        try:
+            position, orientation = pack_target(goal.pack_pose.pose)
+        except ValueError as error:
+            return self._reject(str(error))
         with self._mpc_lock:
             if self.mpc is not mpc:
                 return self._reject("the scene changed while the goal arrived: send it again")
@@ -816,12 +824,12 @@ class MpcNode(Node):
         elif episode.reached_fine_tune:
             return  # the retry reached the base meanwhile: nothing to replace
         if problem is None:
-            position, orientation = from_pose(response.pack_pose.pose)
             G = list(response.collision_objects)
             with self._mpc_lock:
                 if self.mpc is not mpc or mpc.task is not episode.task or episode.finished:
                     return  # the goal or the model went meanwhile
                 try:
+                    position, orientation = pack_target(response.pack_pose.pose)
                     mpc.set_goal(position, G, orientation)
                 except ValueError as error:
                     problem = str(error)

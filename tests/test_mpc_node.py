@@ -55,6 +55,8 @@ PACK = (0.5, -0.05, 0.01 + 0.105 / 2)  # the carton standing on the floor
 class Client:
     """The test's node: the action client, and everything the MPC publishes."""
 
+    LATE_FRAME = 0.06  # s of wall time
+
     def __init__(self, graph, object_topic: str | None = None):
         self.graph = graph
         self.node = graph.create_node("mpc_test_client")
@@ -72,7 +74,11 @@ class Client:
         self.pump_pub = n.create_publisher(PumpState, "/pump/state", 10)
         self.status_pub = n.create_publisher(RobotStatus, "/robot_status", 10)
         # Object states published by the test itself, stamped with the latest joint state.
-        self.objects_mode: str | None = None  # None (publish nothing), "good" or "nan"
+        # None (publish nothing), "good", "nan", or "late_frame": each joint stamp's estimates
+        # lack that moment's mocap frame for their first LATE_FRAME s (as when the estimator
+        # publishes on the joint state before the frame comes).
+        self.objects_mode: str | None = None
+        self._stamp_first_seen = (math.nan, 0.0)  # (joint stamp, time.monotonic())
         if object_topic:  # (a 500 Hz subscription slows everything in the process down)
             n.create_subscription(JointState, "/joint_states", self._on_joints, 10)
             self.objects_pub = n.create_publisher(ObjectStateArray, object_topic, 10)
@@ -86,8 +92,13 @@ class Client:
             return
         msg = ObjectStateArray()
         set_stamp(msg.header.stamp, self.joint_stamp)
+        now = time.monotonic()
+        if self.joint_stamp != self._stamp_first_seen[0]:
+            self._stamp_first_seen = (self.joint_stamp, now)
+        unframed = self.objects_mode == "late_frame" and \
+            now - self._stamp_first_seen[1] < self.LATE_FRAME
         for placed in SCENE.placed_objects:
-            state = ObjectState(name=placed.name)
+            state = ObjectState(name=placed.name, time_since_seen=0.008 if unframed else 0.0)
             pos = (math.nan, *placed.pos[1:]) if self.objects_mode == "nan" else placed.pos
             set_pose(state.pose, pos, placed.quat)
             msg.objects.append(state)
@@ -255,6 +266,27 @@ def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_s
     assert len(lagging) <= mpc.advance_waits_expired, lagging
     print(f"{len(stamps)} plans, gaps {gaps.min() * 1e3:.1f}-{gaps.max() * 1e3:.1f} ms, "
           f"median {np.median(gaps) * 1e3:.1f} ms, {response.result.execution_time:.2f} s")
+
+
+def test_in_lockstep_the_mpc_plans_from_the_estimate_with_the_waiting_moments_frame(
+        in_process_graph, tmp_path):
+    """An estimate of the moment the hardware waits at can come before that moment's mocap
+    frame is in it (its newest frame 8 ms older here, for 60 ms of wall time): the MPC waits
+    for the one with the frame instead of planning from poses a push has moved on from."""
+    graph = in_process_graph
+    start_hardware(graph, tmp_path, mode="lockstep", lockstep_lead=0.04)
+    mpc = start_mpc(graph, object_topic="/test/objects", min_state_advance=0.0375)
+    client = Client(graph, object_topic="/test/objects")
+    client.objects_mode = "late_frame"
+    wait_ready(graph, mpc)
+    response = client.result(client.send(), timeout=180.0)
+    assert response.result.outcome == TaskStatus.OUTCOME_SUCCESS, response.result.message
+    lags = np.array(mpc.frame_lags)
+    assert len(lags) >= 20
+    unframed = lags[lags > 1e-6]
+    # Planned without the frame only once FRAME_WAIT had passed (a loaded host): counted.
+    assert len(unframed) <= mpc.frame_waits_expired <= len(lags) // 5, \
+        (len(unframed), mpc.frame_waits_expired, len(lags))
 
 
 def test_without_a_scene_or_state_goals_are_rejected_and_nothing_is_published(

@@ -67,6 +67,7 @@ from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, StageThresholds
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
     MpcDiagnostics,
+    ObjectState,
     ObjectStateArray,
     PumpState,
     RobotStatus,
@@ -108,6 +109,8 @@ RESUBSCRIBE_AFTER = 3.0      # s of wall time without a sample of a polled strea
 ADVANCE_POLL = 0.0005        # s of wall time between looks for a state min_state_advance on
 PLACEMENT_STRATEGIES = {"physics_informed": PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED,
                         "random": PlanPlacement.Request.STRATEGY_RANDOM}
+FRAME_WAIT = 0.25            # s of wall time an estimate of the waiting moment may wait for
+                             # that moment's mocap frame (min_state_advance > 0)
 ADVANCE_WAIT = 2.0           # s of wall time after which the MPC plans anyway (a simulator
                              # that refused the last plan waits for a newer one: no deadlock).
                              # At 0.5 s, a benchmark's two graphs on two cores planned up to
@@ -128,6 +131,8 @@ class ObjectsSample:
     stamp: float
     poses: dict           # name -> (pos, quat wxyz)
     velocities: dict      # name -> (6,) world (angular, linear)
+    frame_stamp: float = -math.inf  # s: its newest mocap frame (stamp when none is observed)
+    received: float = 0.0           # s, time.monotonic() at arrival
 
 
 class Latest:
@@ -160,6 +165,8 @@ class Episode:
     start_time: float | None = None       # s (sim): the first cycle's state stamp
     planned_from: float | None = None     # s (sim): the stamp of the last state planned from
     planned_at: float = field(default_factory=time.monotonic)  # s (wall) of that cycle
+    frame_waits: int = 0                  # plans that waited for their moment's mocap frame
+    frame_waited_for: float = math.nan    # s (sim): the joint stamp last counted there
     execution_time: float = 0.0
     stage: str = PRE_PACK
     reached_fine_tune: bool = False
@@ -339,6 +346,8 @@ class MpcNode(Node):
         self.skipped_cycles = 0
         self.advance_waits_expired = 0  # plans made before min_state_advance (ADVANCE_WAIT)
         self.object_lags: deque = deque(maxlen=10000)  # s: joint minus object stamp, per plan
+        self.frame_lags: deque = deque(maxlen=10000)  # s: joint stamp minus the newest frame's
+        self.frame_waits_expired = 0  # plans made from an estimate without its moment's frame
         self._wake = threading.Event()
 
         inputs = MutuallyExclusiveCallbackGroup()
@@ -453,11 +462,16 @@ class MpcNode(Node):
 
     def _on_objects(self, msg: ObjectStateArray) -> None:
         poses, velocities = {}, {}
+        newest_seen = math.inf
         for state in msg.objects:
             poses[state.name] = from_pose(state.pose)  # ROS (x, y, z, w) -> MuJoCo (w, x, y, z)
             a, v = state.twist.angular, state.twist.linear
             velocities[state.name] = np.array([a.x, a.y, a.z, v.x, v.y, v.z])
-        self._objects.set(ObjectsSample(from_time(msg.header.stamp), poses, velocities))
+            if state.source == ObjectState.SOURCE_OBSERVED:
+                newest_seen = min(newest_seen, float(state.time_since_seen))
+        stamp = from_time(msg.header.stamp)
+        frame = stamp - newest_seen if math.isfinite(newest_seen) else stamp
+        self._objects.set(ObjectsSample(stamp, poses, velocities, frame, time.monotonic()))
 
     def _on_robot_status(self, msg: RobotStatus) -> None:
         with self._lock:
@@ -593,7 +607,9 @@ class MpcNode(Node):
             if hold:  # commanded before the result is out
                 self._publish_hold(self._joints.get())
             text = (f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
-                    f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m)")
+                    f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m"
+                    + (f"; {episode.frame_waits} plans waited for their moment's mocap frame"
+                       if episode.frame_waits else "") + ")")
             # Two call sites: rclpy refuses a logging call site whose severity changes from one
             # call to the next (ValueError), which lost the status of a success after a timeout.
             if outcome == TaskStatus.OUTCOME_SUCCESS:
@@ -728,7 +744,16 @@ class MpcNode(Node):
             early = episode.planned_from is not None \
                 and joints.stamp < episode.planned_from + advance
             lagging = bool(model_objects) and objects.stamp < joints.stamp - 1e-6
-            if early or lagging:
+            # ... with that moment's mocap frame: the estimator publishes on new inputs, and
+            # the joint state can come first (the lockstep hardware sends a frame of the
+            # moment it waits at; a few ms of a push then lacked from the objects' poses).
+            unframed = bool(model_objects) and not lagging \
+                and objects.frame_stamp < joints.stamp - 1e-6 \
+                and time.monotonic() - objects.received < FRAME_WAIT
+            if unframed and episode.frame_waited_for != joints.stamp:
+                episode.frame_waits += 1
+                episode.frame_waited_for = joints.stamp
+            if early or lagging or unframed:
                 if time.monotonic() - episode.planned_at < ADVANCE_WAIT:
                     time.sleep(ADVANCE_POLL)  # not a bad state: the simulator is not there yet
                     return True
@@ -739,6 +764,9 @@ class MpcNode(Node):
         episode.planned_from, episode.planned_at = joints.stamp, time.monotonic()
         if model_objects:
             self.object_lags.append(joints.stamp - objects.stamp)
+            self.frame_lags.append(joints.stamp - objects.frame_stamp)
+            if advance > 0.0 and objects.frame_stamp < joints.stamp - 1e-6:
+                self.frame_waits_expired += 1
 
         poses = {n: objects.poses[n] for n in model_objects}
         velocities = {n: objects.velocities[n] for n in model_objects}

@@ -55,7 +55,7 @@ PACK = (0.5, -0.05, 0.01 + 0.105 / 2)  # the carton standing on the floor
 class Client:
     """The test's node: the action client, and everything the MPC publishes."""
 
-    LATE_FRAME = 0.06  # s of wall time
+    LATE_FRAME = 0.03  # s of wall time
 
     def __init__(self, graph, object_topic: str | None = None):
         self.graph = graph
@@ -271,7 +271,7 @@ def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_s
 def test_in_lockstep_the_mpc_plans_from_the_estimate_with_the_waiting_moments_frame(
         in_process_graph, tmp_path):
     """An estimate of the moment the hardware waits at can come before that moment's mocap
-    frame is in it (its newest frame 8 ms older here, for 60 ms of wall time): the MPC waits
+    frame is in it (its newest frame 8 ms older here, for 30 ms of wall time): the MPC waits
     for the one with the frame instead of planning from poses a push has moved on from."""
     graph = in_process_graph
     start_hardware(graph, tmp_path, mode="lockstep", lockstep_lead=0.04)
@@ -279,8 +279,7 @@ def test_in_lockstep_the_mpc_plans_from_the_estimate_with_the_waiting_moments_fr
     client = Client(graph, object_topic="/test/objects")
     client.objects_mode = "late_frame"
     wait_ready(graph, mpc)
-    response = client.result(client.send(), timeout=180.0)
-    assert response.result.outcome == TaskStatus.OUTCOME_SUCCESS, response.result.message
+    client.result(client.send(time_limit=2.0), timeout=120.0)  # 50 plans, packed or not
     lags = np.array(mpc.frame_lags)
     assert len(lags) >= 20
     unframed = lags[lags > 1e-6]

@@ -11,7 +11,8 @@ mpc:
     uninformed_physics: false      # the Uninformed Physics baseline: no container objects
     object_state_topic: /estimator/objects  # or /ground_truth/objects (simulation only)
     min_state_advance: 0.0         # s of sim time the state must move on before the next
-                                   # cycle, > 0 also waiting for object states of its time;
+                                   # cycle, > 0 also waiting for object states of its time
+                                   # (and up to 0.25 s for those with its mocap frame);
                                    # 0 = plan continuously (the bringup scripts set 0.0375
                                    # under a lockstep simulator: one plan per 40 ms)
     state_timeout: 0.25            # s: joint state not received for this long (wall), or

@@ -14,6 +14,10 @@
 #   rjv                  joint velocity per joint (rad/s); a list gives per-joint weights
 #   obstacle_repulsion   exp(-xy distance of each object in G to the target), weight decaying
 #                        linearly to 0 over or_decay_steps MPC steps from the start of INSERT
+#   wall_clearance       how far the tool's pump housing (both ends of its cylinder) is inside
+#                        `margin` (3 mm) of a container wall's inner face, once its bottom is
+#                        within 2 cm above the walls' top (m, saturating at 5 mm; 4 components);
+#                        not in the paper (optional, default 0): see below
 #   control              joint torque (Nm): not in the paper; a small weight keeps the
 #                        iLQR's control Hessian well conditioned
 scales:
@@ -24,6 +28,7 @@ scales:
   rjl: 1.0
   rjv: 1.0
   obstacle_repulsion: 1.0
+  wall_clearance: 0.001
   control: 10.0
 or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # Deviations from the paper's Table, measured in closed loop against the emulator:
@@ -33,6 +38,13 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # - yaw, added: the planner's pose has a yaw and G is what collides at that yaw, but the paper's
 #   residuals leave the held object's yaw free; on generated scenes the carton arrived at the
 #   HOME yaw, up to 90 degrees off (a 63 x 90 mm footprint turned), onto other objects.
+# - wall_clearance, added (weight 1 in every stage; the room the planner leaves the housing,
+#   `tool_radius`, is 4 mm, so a pack pose itself costs nothing): with the suction pump and the
+#   40 N stop (`mpc_trials.py --seeds 0-47 --held-mode suction --force-limit 40`) 22 of 48
+#   packed against 18, force stops 7 against 16 (the housing on a rim at up to 233 N), more
+#   suction releases (11 against 5); in `ideal` 31 of seeds 0-39 against 32. Its weight at
+#   0.1 left housings 1-2 mm from the wall and on the rim; an ee_force weight of 1 in PRE_PACK
+#   besides (a retry lifts among the objects and walls) packed 26 of 40 in `ideal`: not kept.
 # Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
 # of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
 # graph the same 23 of seeds 0-39 (README, Benchmarks) at twice the mean EE force.
@@ -47,6 +59,7 @@ stages:
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: 0.02, w_f: 1.0}
     obstacle_repulsion: {w: 0.0, w_f: 0.0}
+    wall_clearance: {w: 1.0, w_f: 1.0}
     control: {w: 0.001, w_f: 0.0}
   INSERT:
     pos_x: {w: 1.0, w_f: 100.0}
@@ -58,6 +71,7 @@ stages:
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02], w_f: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02]}
     obstacle_repulsion: {w: 1.0, w_f: 1.0}
+    wall_clearance: {w: 1.0, w_f: 1.0}
     control: {w: 0.001, w_f: 0.0}
   FINE_TUNE:
     pos_x: {w: 1.0, w_f: 200.0}
@@ -69,4 +83,5 @@ stages:
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: 0.02, w_f: 1.0}
     obstacle_repulsion: {w: 0.0, w_f: 0.0}
+    wall_clearance: {w: 1.0, w_f: 1.0}
     control: {w: 0.001, w_f: 0.0}

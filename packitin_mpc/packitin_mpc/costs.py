@@ -19,9 +19,9 @@ from packitin_sim import panda
 
 STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
 RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "yaw", "ee_force", "rjl", "rjv",
-             "obstacle_repulsion", "control")
+             "obstacle_repulsion", "wall_clearance", "control")
 # Residuals a weights file may leave out (weight 0): not in the paper's Table.
-OPTIONAL_RESIDUALS = ("yaw",)
+OPTIONAL_RESIDUALS = ("yaw", "wall_clearance")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "config" / "weights.yaml"
 JOINT_MID = 0.5 * (panda.JOINT_LOWER + panda.JOINT_UPPER)
 
@@ -42,7 +42,8 @@ class Weights:
 
 
 def _components(name: str) -> int:
-    return {"ee_force": 3, "rjl": 7, "rjv": 7, "control": 7, "upright": 2}.get(name, 1)
+    return {"ee_force": 3, "rjl": 7, "rjv": 7, "control": 7, "upright": 2,
+            "wall_clearance": 4}.get(name, 1)
 
 
 def load_weights(path: str | Path | None = None) -> Weights:
@@ -75,10 +76,67 @@ def load_weights(path: str | Path | None = None) -> Weights:
                                 ("upright", "upright"), ("yaw", "yaw"),
                                 ("ee_force", "ee_force"), ("rjl", "rjl"),
                                 ("rjv", "rjv"), ("obstacle_repulsion", "obstacle_repulsion"),
-                                ("control", "control"))}
+                                ("wall_clearance", "wall_clearance"), ("control", "control"))}
     if any(s <= 0 for s in scales.values()):
         raise ValueError(f"{path}: scales must be positive")
     return Weights(stages, scales, int(data.get("or_decay_steps", 800)))
+
+
+@dataclass(frozen=True)
+class WallClearance:
+    """Where the tool's housing may go: the container's inner walls and their top.
+
+    The housing is a cylinder of `housing_radius` from `housing_offset` to `housing_offset +
+    housing_length` above the held object's centre along its z axis. Once its bottom is lower
+    than `band` above the walls' top (the residual fades in from there to the top), each of its
+    ends keeps `margin` from each inner wall face: the ends bound the part at the rim's height
+    whichever way the tool leans. Beyond the margin the residual grows like a hinge that
+    saturates at `saturation`. The MPC's tip force sensor does not feel the housing, and a
+    housing landing on a rim is what stopped the robot (a force failure) in `realistic` runs."""
+
+    centre: np.ndarray          # (3,) world position of the inner floor's centre
+    rotation: np.ndarray        # (3, 3) container frame axes in the world (columns)
+    half_extent: np.ndarray     # (2,) inner half width (x) and half length (y)
+    wall_height: float          # walls' top above the floor
+    housing_radius: float
+    housing_offset: float       # held object's centre to the housing's bottom, along its z
+    housing_length: float
+    margin: float = 0.003
+    band: float = 0.02
+    saturation: float = 0.005
+
+    def residual(self, held_pos: np.ndarray, held_zaxis: np.ndarray):
+        """r (T+1, 4): bottom x, y, top x, y; d r / d held_pos, d r / d held_zaxis (T+1, 4, 3)."""
+        n = held_pos.shape[0]
+        bottom = (held_pos + self.housing_offset * held_zaxis - self.centre) @ self.rotation
+        fade = np.clip(1.0 - (bottom[:, 2] - self.wall_height) / self.band, 0.0, 1.0)
+        fading = (fade > 0.0) & (fade < 1.0)
+        d_fade = np.where(fading, -1.0 / self.band, 0.0)     # d fade / d bottom z (frame)
+        r = np.zeros((n, 4))
+        dr_dpos, dr_dz = np.zeros((n, 4, 3)), np.zeros((n, 4, 3))
+        for end, along in enumerate((self.housing_offset,
+                                     self.housing_offset + self.housing_length)):
+            p = (held_pos + along * held_zaxis - self.centre) @ self.rotation
+            closeness = self.margin - (self.half_extent - np.abs(p[:, :2]) - self.housing_radius)
+            # A hinge saturating at `saturation`: it keeps the margin near a wall; a housing
+            # far outside it (over the rim, or leaning) must not dominate the whole cost.
+            c = self.saturation
+            tanh = np.tanh(np.maximum(0.0, closeness) / c)
+            hinge = c * tanh
+            slope = np.where(closeness > 0.0, 1.0 - tanh * tanh, 0.0)
+            rows = slice(2 * end, 2 * end + 2)
+            r[:, rows] = hinge * fade[:, None]
+            # Lateral through the hinge (at this end), vertical through the fade (the bottom's).
+            lateral = np.zeros((n, 2, 3))
+            for a in range(2):
+                lateral[:, a, a] = np.sign(p[:, a]) * slope[:, a] * fade
+            vertical = np.zeros((n, 2, 3))
+            vertical[:, :, 2] = hinge * d_fade[:, None]
+            # p = R^T (world point - centre): d / d world = (d / d p) R^T
+            lateral, vertical = lateral @ self.rotation.T, vertical @ self.rotation.T
+            dr_dpos[:, rows] = lateral + vertical
+            dr_dz[:, rows] = along * lateral + self.housing_offset * vertical
+        return r, dr_dpos, dr_dz
 
 
 @dataclass
@@ -110,8 +168,9 @@ class TaskCost:
     """Residuals, weights and their Gauss-Newton derivatives for the packing task."""
 
     def __init__(self, weights: Weights, held_weight_in_tip_frame: np.ndarray, nx: int,
-                 object_offset: int = 7):
+                 object_offset: int = 7, walls: WallClearance | None = None):
         self.weights = weights
+        self.walls = walls  # None: no wall_clearance residual (its weight is then ignored)
         self.tip_weight = np.asarray(held_weight_in_tip_frame, float)  # removed from ee_force
         self.nx = nx
         self.nq_r = nx // 2
@@ -147,6 +206,8 @@ class TaskCost:
             "rjl": np.cosh(qt.q - JOINT_MID) - 1.0,
             "rjv": qt.qd,
             "control": np.vstack([qt.controls, np.zeros((1, 7))]),
+            "wall_clearance": (self.walls.residual(qt.held_pos, qt.held_zaxis)[0]
+                               if self.walls is not None else np.zeros((T + 1, 4))),
         }
         if target.repulsed:
             d = qt.objects_xy[:, list(target.repulsed), :] - target.target[:2]
@@ -235,6 +296,11 @@ class TaskCost:
                 jx[:, k, col:col + 2] = -(r[:, k] / dist)[:, None] * d
             add("obstacle_repulsion", r, jx, zeros_u(n),
                 np.repeat(weights["obstacle_repulsion"], n, axis=1))
+        if self.walls is not None:
+            r, dr_dpos, dr_dz = self.walls.residual(quantities.held_pos, quantities.held_zaxis)
+            add("wall_clearance", r,
+                dr_dpos @ jp + dr_dz @ sensor_jac_x["held_zaxis"],
+                dr_dpos @ jpu + dr_dz @ sensor_jac_u["held_zaxis"], weights["wall_clearance"])
         ju = np.zeros((T + 1, 7, nu))
         ju[:, idx, idx] = 1.0
         add("control", blocks["control"], np.zeros((T + 1, 7, nx)), ju, weights["control"])

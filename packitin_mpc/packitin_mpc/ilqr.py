@@ -32,13 +32,25 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from packitin_mpc.costs import TaskCost, TaskTarget, TrajectoryQuantities, Weights
+from packitin_mpc.costs import TaskCost, TaskTarget, TrajectoryQuantities, WallClearance, Weights
 from packitin_sim import panda
 from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 
 FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 ALPHAS = (1.0, 0.4, 0.12, 0.03)
 HELD_XAXIS_SENSOR = "held_xaxis"
+
+
+def wall_clearance(world: World) -> WallClearance:
+    """The housing's room in this world's container (the tool above the held object's top)."""
+    container = world.scene.container
+    return WallClearance(
+        centre=np.asarray(container.pos, float), rotation=container.rotation,
+        half_extent=0.5 * np.array([container.width, container.length]),
+        wall_height=float(container.wall_height),
+        housing_radius=panda.PUMP_HOUSING_RADIUS,
+        housing_offset=0.5 * world.scene.object_to_pack_spec.height + panda.PUMP_NOZZLE_LENGTH,
+        housing_length=panda.PUMP_HOUSING_LENGTH)
 
 
 def add_yaw_sensor(world: World) -> None:
@@ -104,7 +116,8 @@ class ILQR:
         held_mass = float(m.body_subtreemass[world.held_body])
         # At rest with the tool pointing down, the tip sensor reads the held object's weight
         # along the tool axis: remove it so EE FORCE penalises contact forces only.
-        self.cost = TaskCost(weights, np.array([0.0, 0.0, -held_mass * 9.81]), self.nx)
+        self.cost = TaskCost(weights, np.array([0.0, 0.0, -held_mass * 9.81]), self.nx,
+                             walls=wall_clearance(world))
         self.u_low, self.u_high = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1]
 
         # Knots every `interval` steps and at T; the last span interpolates towards the

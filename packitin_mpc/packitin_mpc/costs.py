@@ -105,15 +105,22 @@ class WallClearance:
     band: float = 0.02
     saturation: float = 0.005
 
-    def residual(self, held_pos: np.ndarray, held_zaxis: np.ndarray):
-        """r (T+1, 4): bottom x, y, top x, y; d r / d held_pos, d r / d held_zaxis (T+1, 4, 3)."""
+    def residual(self, held_pos: np.ndarray, held_zaxis: np.ndarray) -> np.ndarray:
+        """r (T+1, 4): bottom x, y, top x, y (what the cost of every line-search candidate
+        needs: no Jacobians)."""
+        return self.residual_and_jacobians(held_pos, held_zaxis, jacobians=False)[0]
+
+    def residual_and_jacobians(self, held_pos: np.ndarray, held_zaxis: np.ndarray,
+                               jacobians: bool = True):
+        """r (T+1, 4) and d r / d held_pos, d r / d held_zaxis (T+1, 4, 3) (None without
+        `jacobians`)."""
         n = held_pos.shape[0]
         bottom = (held_pos + self.housing_offset * held_zaxis - self.centre) @ self.rotation
         fade = np.clip(1.0 - (bottom[:, 2] - self.wall_height) / self.band, 0.0, 1.0)
         fading = (fade > 0.0) & (fade < 1.0)
         d_fade = np.where(fading, -1.0 / self.band, 0.0)     # d fade / d bottom z (frame)
         r = np.zeros((n, 4))
-        dr_dpos, dr_dz = np.zeros((n, 4, 3)), np.zeros((n, 4, 3))
+        dr_dpos, dr_dz = (np.zeros((n, 4, 3)), np.zeros((n, 4, 3))) if jacobians else (None, None)
         for end, along in enumerate((self.housing_offset,
                                      self.housing_offset + self.housing_length)):
             p = (held_pos + along * held_zaxis - self.centre) @ self.rotation
@@ -123,10 +130,12 @@ class WallClearance:
             c = self.saturation
             tanh = np.tanh(np.maximum(0.0, closeness) / c)
             hinge = c * tanh
-            slope = np.where(closeness > 0.0, 1.0 - tanh * tanh, 0.0)
             rows = slice(2 * end, 2 * end + 2)
             r[:, rows] = hinge * fade[:, None]
+            if not jacobians:
+                continue
             # Lateral through the hinge (at this end), vertical through the fade (the bottom's).
+            slope = np.where(closeness > 0.0, 1.0 - tanh * tanh, 0.0)
             lateral = np.zeros((n, 2, 3))
             for a in range(2):
                 lateral[:, a, a] = np.sign(p[:, a]) * slope[:, a] * fade
@@ -206,7 +215,7 @@ class TaskCost:
             "rjl": np.cosh(qt.q - JOINT_MID) - 1.0,
             "rjv": qt.qd,
             "control": np.vstack([qt.controls, np.zeros((1, 7))]),
-            "wall_clearance": (self.walls.residual(qt.held_pos, qt.held_zaxis)[0]
+            "wall_clearance": (self.walls.residual(qt.held_pos, qt.held_zaxis)
                                if self.walls is not None else np.zeros((T + 1, 4))),
         }
         if target.repulsed:
@@ -297,7 +306,8 @@ class TaskCost:
             add("obstacle_repulsion", r, jx, zeros_u(n),
                 np.repeat(weights["obstacle_repulsion"], n, axis=1))
         if self.walls is not None:
-            r, dr_dpos, dr_dz = self.walls.residual(quantities.held_pos, quantities.held_zaxis)
+            r, dr_dpos, dr_dz = self.walls.residual_and_jacobians(quantities.held_pos,
+                                                                  quantities.held_zaxis)
             add("wall_clearance", r,
                 dr_dpos @ jp + dr_dz @ sensor_jac_x["held_zaxis"],
                 dr_dpos @ jpu + dr_dz @ sensor_jac_u["held_zaxis"], weights["wall_clearance"])

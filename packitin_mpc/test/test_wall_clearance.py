@@ -40,7 +40,7 @@ def test_the_residual_is_zero_with_room_and_above_the_rim_and_grows_towards_a_wa
         [x_touch, 0.0, w.wall_height + 0.5 * w.band],  # touching, half faded in
         [0.0, -(w.half_extent[1] - w.housing_radius), 0.05],  # touching the -y wall
     ])
-    r = w.residual(np.array([held_at(w, p) for p in points]), np.tile(UP, (len(points), 1)))[0]
+    r = w.residual(np.array([held_at(w, p) for p in points]), np.tile(UP, (len(points), 1)))
     hinge = lambda depth: w.saturation * np.tanh(np.asarray(depth) / w.saturation)
     assert np.all(r[:3] == 0.0)
     for end in (0, 2):  # upright: both ends of the housing alike
@@ -49,13 +49,13 @@ def test_the_residual_is_zero_with_room_and_above_the_rim_and_grows_towards_a_wa
         assert np.allclose(r[3:6, end + 1], 0.0)
         assert np.allclose(r[6, end:end + 2], [0.0, hinge(w.margin)])
     # Far over the rim, low: the residual saturates.
-    far = w.residual(held_at(w, np.array([x_touch + 0.05, 0.0, 0.05]))[None], UP[None])[0]
+    far = w.residual(held_at(w, np.array([x_touch + 0.05, 0.0, 0.05]))[None], UP[None])
     assert w.saturation * 0.99 < far[0, 0] <= w.saturation
     # Leaning towards the wall: the bottom has room, the top end does not.
     lean = np.radians(5.0)
     zaxis = w.rotation @ np.array([np.sin(lean), 0.0, np.cos(lean)])
     bottom = np.array([x_touch - 2 * w.margin, 0.0, 0.05])
-    r = w.residual(held_at(w, bottom, zaxis)[None], zaxis[None])[0][0]
+    r = w.residual(held_at(w, bottom, zaxis)[None], zaxis[None])[0]
     overhang = w.housing_length * np.sin(lean) - 2 * w.margin
     assert r[0] == 0.0 and np.isclose(r[2], hinge(w.margin + overhang))
 
@@ -70,12 +70,13 @@ def test_the_residual_jacobians_match_finite_differences():
         zaxis = UP + rng.normal(0.0, 0.05, 3)
         zaxis /= np.linalg.norm(zaxis)
         pos = held_at(w, local, zaxis)
-        r, d_pos, d_z = w.residual(pos[None], zaxis[None])
+        r, d_pos, d_z = w.residual_and_jacobians(pos[None], zaxis[None])
+        assert np.array_equal(r, w.residual(pos[None], zaxis[None]))
         eps = 1e-7
         for k in range(3):
             step = eps * np.eye(3)[k]
-            numeric_pos = (w.residual((pos + step)[None], zaxis[None])[0] - r)[0] / eps
-            numeric_z = (w.residual(pos[None], (zaxis + step)[None])[0] - r)[0] / eps
+            numeric_pos = (w.residual((pos + step)[None], zaxis[None]) - r)[0] / eps
+            numeric_z = (w.residual(pos[None], (zaxis + step)[None]) - r)[0] / eps
             assert np.allclose(numeric_pos, d_pos[0, :, k], atol=1e-5)
             assert np.allclose(numeric_z, d_z[0, :, k], atol=1e-5)
 

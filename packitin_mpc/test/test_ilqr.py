@@ -142,8 +142,9 @@ def test_the_nominal_rollout_is_mujocos_rollout_step_for_step(free_space_world):
     assert np.array_equal(optimizer.S[:-1], sensors[0])
 
 
-def pressing_on_the_can(scene, options):
-    """The MPC of a scene whose tomato tin is in G, run until the carton presses on it."""
+def pressing_on_the_can(scene, options, knots_in_contact: int = 0):
+    """The MPC of a scene whose tomato tin is in G, run until the carton presses on it (and
+    its current plan touches an object at `knots_in_contact` knots or more)."""
     emulator = Emulator(World(scene, WorldOptions(held_mode="rigid")))
     mpc = PackingMPC(scene, options)
     mpc.set_goal(np.array([0.55, 0.0, 0.01 + 0.105 / 2]), ["tomato_can"])
@@ -153,6 +154,10 @@ def pressing_on_the_can(scene, options):
 
     def stop_at_contact(plan, e):
         if np.linalg.norm(e.external_force) > 2.0:
+            if knots_in_contact:
+                mpc.optimizer._nominal_and_derivatives()  # the plan's own knots
+                if mpc.optimizer._contact_knots < knots_in_contact:
+                    return
             raise Touched
 
     with pytest.raises(Touched):
@@ -270,8 +275,8 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
     scene = upright_scene([(catalogue.get("tomato_can"), (0.52, -0.03)),
                            (catalogue.get("soup_can"), (0.45, 0.12))])
     # Interval 10: knots at every 10th step, three or more of them in contact on this press.
-    optimizer = pressing_on_the_can(scene, MPCOptions(threads=1, derivative_interval=10)
-                                    ).optimizer
+    optimizer = pressing_on_the_can(scene, MPCOptions(threads=1, derivative_interval=10),
+                                    knots_in_contact=3).optimizer
     optimizer._nominal_and_derivatives()
     in_contact = 0
     for t in range(0, 101, 10):
@@ -318,8 +323,12 @@ def test_the_backward_pass_over_the_coupled_rows_gives_the_whole_states_gains():
         k, K = optimizer._backward_coupled(A, B, *derivatives)
         optimizer.regularization = regularization
         k_all, K_all = optimizer._backward(A, B, *derivatives)
-        np.testing.assert_allclose(k, k_all, rtol=0, atol=1e-9 * np.abs(k_all).max())
-        np.testing.assert_allclose(K, K_all, rtol=0, atol=1e-9 * np.abs(K_all).max())
+        # Equal up to rounding: the two passes multiply matrices of different sizes (BLAS
+        # sums in other orders), and the press's Q_uu is near singular (regularisation ~1e-4),
+        # which amplifies rounding to a few 1e-8 of the largest gain; a row left out wrongly
+        # changes gains at order one.
+        np.testing.assert_allclose(k, k_all, rtol=0, atol=1e-6 * np.abs(k_all).max())
+        np.testing.assert_allclose(K, K_all, rtol=0, atol=1e-6 * np.abs(K_all).max())
         left_out = sorted(set(range(optimizer.nx)) - coupled)
         assert np.all(K[:, :, left_out] == 0.0)
     optimizer.close()

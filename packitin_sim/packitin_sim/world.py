@@ -237,7 +237,10 @@ def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
             _add_sliding_object(spec, scene.spec(placed.name), placed.name, placed.quat)
     panda.set_sim_options(spec)
     spec.option.timestep = options.timestep
-    spec.option.jacobian = mujoco.mjtJacobian.mjJAC_DENSE  # pump force reads efc_J rows
+    # The suction pump's load reads efc_J rows (dense); elsewhere sparse Jacobians are faster
+    # (bench_mpc.py: a step 7 %, mjd_transitionFD 30 % faster at nv = 22) to rounding.
+    spec.option.jacobian = (mujoco.mjtJacobian.mjJAC_DENSE if options.held_mode == "suction"
+                            else mujoco.mjtJacobian.mjJAC_SPARSE)
     panda.add_panda(spec, visual=options.visual, joint_friction=options.joint_friction)
     _add_cameras(spec, scene)
     if options.held_mode == "none":

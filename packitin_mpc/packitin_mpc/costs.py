@@ -263,7 +263,7 @@ class TaskCost:
         (T+1, 3, nx) and (T+1, 3, nu). The residuals read from sensors have dense Jacobian
         rows and go through batched products; the others (joint limits and velocities,
         controls, obstacle repulsion) touch one or two columns each and are added in place,
-        which keeps their zeros out of the products (1.0 ms instead of 2.4 at nx = 44)."""
+        which keeps their zeros out of the products (0.6-0.7x the time at nx = 44)."""
         T = quantities.controls.shape[0]
         blocks = self.residuals(quantities, target)
         weights = self._weights_over_time(target, T)

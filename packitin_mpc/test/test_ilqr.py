@@ -98,7 +98,10 @@ def test_closed_loop_reaches_the_base_through_contact_with_a_can_in_the_way(held
                           float(np.linalg.norm(e.external_force))))
     assert result.outcome == "success", result
     assert max(peak_force) > 1.0  # it touched the can on the way down
-    assert result.final_distance < 0.05
+    # At the base within 6 cm of the pack pose: rounding-level changes of the derivatives
+    # (finite-difference step 0.99e-6 to 1.01e-6) move this contact-rich trial's end
+    # between 2.3 and 5.7 cm and its time between 12 and 17 s.
+    assert result.final_distance < 0.06
     assert mpc.task.inside(mpc.held_position(mpc.full_state(loop.measure())))
 
 
@@ -301,7 +304,7 @@ def test_the_backward_pass_over_the_coupled_rows_gives_the_whole_states_gains():
     catalogue = load_catalogue()
     scene = upright_scene([(catalogue.get("tomato_can"), (0.52, -0.03)),
                            (catalogue.get("soup_can"), (0.45, 0.12))])
-    mpc = pressing_on_the_can(scene, MPCOptions(threads=1))
+    mpc = pressing_on_the_can(scene, MPCOptions(threads=1), knots_in_contact=1)
     optimizer = mpc.optimizer
     n_arm, half = 7, optimizer.nx // 2
     target = mpc.task.target()

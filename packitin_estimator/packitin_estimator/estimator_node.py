@@ -205,7 +205,8 @@ class EstimatorNode(Node):
         try:
             scene = scene_from_description(msg, self._catalogue)
             estimator = PhysicsEstimator(scene, self.config)
-        # FatalError: a scene of many overlapping objects overflows MuJoCo's contact stack.
+        # ValueError: among others, objects that overlap deeply (World refuses them); FatalError:
+        # any other scene that overflows MuJoCo's memory.
         except (ValueError, KeyError, mujoco.FatalError) as error:
             self.get_logger().error(f"scene {msg.scene_id!r} refused, keeping the previous "
                                     f"model: {error}")

@@ -408,7 +408,8 @@ class MpcNode(Node):
         try:
             scene = scene_from_description(msg, self.catalogue)
             mpc = PackingMPC(scene, self.options, self.weights)
-        # FatalError: a scene of many overlapping objects overflows MuJoCo's contact stack.
+        # ValueError: among others, objects that overlap deeply (World refuses them); FatalError:
+        # any other scene that overflows MuJoCo's memory.
         except (ValueError, KeyError, mujoco.FatalError) as error:
             self.get_logger().error(f"scene {msg.scene_id!r} refused, keeping the previous "
                                     f"model: {error}")

@@ -23,6 +23,8 @@ from packitin_sim.catalogue import add_object
 from packitin_sim.scene import Scene, build_scene_spec
 
 HELD_MODES = ("suction", "rigid", "none")
+# Deepest interpenetration of two objects a scene may have (settled scenes: a few mm at most).
+MAX_OBJECT_OVERLAP = 0.01
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,7 @@ class World:
                                     for n in self.object_names], dtype=int)
         self.object_geoms = np.array([m.geom(f"{n}_geom").id for n in self.object_names],
                                      dtype=int)
+        self._refuse_deep_overlaps()
         self.held_name = self.scene.object_to_pack if options.held_mode != "none" else None
         self.held_body = m.body(self.held_name).id if self.held_name else -1
         self.held_qpos = self.held_dof = None
@@ -134,6 +137,27 @@ class World:
         self._jac_buffer = np.zeros((3, m.nv))
         self.home_qpos = self._home_qpos()
         self.reset()
+
+    def _refuse_deep_overlaps(self) -> None:
+        """A scene whose objects interpenetrate by more than MAX_OBJECT_OVERLAP is not one to
+        simulate (60 cans at one spot: 1830 contacts, 36 ms a step, thrown apart): refused with
+        the pair named, before any step (its contacts come from collision detection alone)."""
+        if self.object_bodies.size < 2:
+            return
+        m, d = self.model, mujoco.MjData(self.model)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        n = d.ncon
+        body1 = m.geom_bodyid[d.contact.geom1[:n]]
+        body2 = m.geom_bodyid[d.contact.geom2[:n]]
+        deep = (np.isin(body1, self.object_bodies) & np.isin(body2, self.object_bodies)
+                & (d.contact.dist[:n] < -MAX_OBJECT_OVERLAP))
+        if deep.any():
+            worst = int(np.flatnonzero(deep)[np.argmin(d.contact.dist[:n][deep])])
+            raise ValueError(
+                f"objects {m.body(body1[worst]).name!r} and {m.body(body2[worst]).name!r} "
+                f"overlap by {-d.contact.dist[worst] * 100:.1f} cm (at most "
+                f"{MAX_OBJECT_OVERLAP * 100:g} cm): not a scene to simulate")
 
     def _home_qpos(self) -> np.ndarray:
         """The scene at qpos0 with the arm at HOME and a suction-held object under the tip."""

@@ -1,5 +1,6 @@
 """The emulated Panda: PD + FF tracking, the suction pump and the force safety stop."""
 
+import dataclasses
 import math
 
 import mujoco
@@ -205,3 +206,17 @@ def test_the_robot_stops_when_the_external_force_exceeds_the_limit():
     q_unlimited, _ = unlimited.world.arm_state()
     assert np.linalg.norm(q - stopped.target) > np.linalg.norm(q_unlimited - unlimited.target)
     assert stopped.peak_force < unlimited.peak_force
+
+
+@pytest.mark.parametrize("held_mode", ["suction", "rigid"])
+def test_a_scene_of_deeply_overlapping_objects_is_refused_by_name(held_mode):
+    """Two tins 2 cm into each other are refused before any step, with the pair named; tins
+    that touch are not (generated scenes interpenetrate by 1.3 mm at most over 300 seeds)."""
+    tin = catalogue_object("tomato_can")
+    other = dataclasses.replace(tin, name="tomato_can_2")
+    diameter = 2 * tin.size[0]
+    with pytest.raises(ValueError, match=r"'tomato_can' and 'tomato_can_2' overlap by 2\.0 cm"):
+        World(hand_built_scene([(tin, (0.5, 0.0)), (other, (0.5 + diameter - 0.02, 0.0))]),
+              WorldOptions(held_mode=held_mode))
+    World(hand_built_scene([(tin, (0.5, 0.0)), (other, (0.5 + diameter - 0.001, 0.0))]),
+          WorldOptions(held_mode=held_mode))

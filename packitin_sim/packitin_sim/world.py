@@ -116,7 +116,6 @@ class World:
                                     for n in self.object_names], dtype=int)
         self.object_geoms = np.array([m.geom(f"{n}_geom").id for n in self.object_names],
                                      dtype=int)
-        self._refuse_deep_overlaps()
         self.held_name = self.scene.object_to_pack if options.held_mode != "none" else None
         self.held_body = m.body(self.held_name).id if self.held_name else -1
         self.held_qpos = self.held_dof = None
@@ -136,6 +135,7 @@ class World:
                                  or m.body(b).name in ("pump", panda.NOZZLE_BODY)]
         self._jac_buffer = np.zeros((3, m.nv))
         self.home_qpos = self._home_qpos()
+        self._refuse_deep_overlaps()
         self.reset()
 
     def _refuse_deep_overlaps(self) -> None:
@@ -145,6 +145,7 @@ class World:
         if self.object_bodies.size < 2:
             return
         m, d = self.model, mujoco.MjData(self.model)
+        d.qpos[:] = self.home_qpos  # the scene's poses (sliding objects' too)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_collision(m, d)
         n = d.ncon

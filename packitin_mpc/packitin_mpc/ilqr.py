@@ -468,7 +468,7 @@ class ILQR:
         G = (Q_uu + rI)^-1 [Q_u | Q_ux] (so k, K = -G), the value function's update is
         G_x^T (Q_uu G - 2 [Q_u | Q_ux]) for V_x and V_xx at once. The recursion is bound by
         numpy's per-call overhead at these sizes (44 x 51), so fewer, larger calls is what
-        counts: 0.88x the time of the separate products."""
+        counts: 0.85x the time of the separate products."""
         T, nx, nu = self.T, A.shape[1], self.nu
         nz = nx + nu
         # Buffers kept per state size: fresh arrays of these sizes (MBs) cost page faults.

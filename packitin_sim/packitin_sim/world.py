@@ -263,7 +263,7 @@ def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
     panda.set_sim_options(spec)
     spec.option.timestep = options.timestep
     # The suction pump's load reads efc_J rows (dense); elsewhere sparse Jacobians are faster
-    # (bench_mpc.py: a step 7 %, mjd_transitionFD 30 % faster at nv = 22) to rounding.
+    # (on the MPC's model at nv = 22: a step 7 %, mjd_transitionFD 30 % faster), equal to rounding.
     spec.option.jacobian = (mujoco.mjtJacobian.mjJAC_DENSE if options.held_mode == "suction"
                             else mujoco.mjtJacobian.mjJAC_SPARSE)
     panda.add_panda(spec, visual=options.visual, joint_friction=options.joint_friction)

@@ -144,7 +144,7 @@ class World:
         the pair named, before any step (its contacts come from collision detection alone)."""
         if self.object_bodies.size < 2:
             return
-        m, d = self.model, mujoco.MjData(self.model)
+        m, d = self.model, self.data  # reset() clears it next
         d.qpos[:] = self.home_qpos  # the scene's poses (sliding objects' too)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_collision(m, d)

@@ -184,8 +184,14 @@ class TaskCost:
         self.nx = nx
         self.nq_r = nx // 2
         self.object_offset = object_offset  # first reduced position index of object 0
+        self._last_weights: tuple[tuple, dict[str, np.ndarray]] | None = None
 
     def _weights_over_time(self, target: TaskTarget, T: int) -> dict[str, np.ndarray]:
+        """{residual: (T+1, n)} for the target's stage (and OR decay), read-only: the last
+        ones are kept, as an iteration asks for them once per candidate with the same target."""
+        key = (target.stage, T, target.or_steps_elapsed if target.repulsed else None)
+        if self._last_weights is not None and self._last_weights[0] == key:
+            return self._last_weights[1]
         stage = self.weights.stages[target.stage]
         out = {}
         for name in RESIDUALS:
@@ -199,12 +205,20 @@ class TaskCost:
             steps = target.or_steps_elapsed + np.arange(T + 1)
             decay = np.maximum(0.0, 1.0 - steps / z)
             out["obstacle_repulsion"] = out["obstacle_repulsion"] * decay[:, None]
+        for w in out.values():
+            w.setflags(write=False)
+        self._last_weights = (key, out)
         return out
 
-    def residuals(self, quantities: TrajectoryQuantities, target: TaskTarget):
-        """Residual blocks as {name: (T+1, n)} (control: last row zero)."""
+    def residuals(self, quantities: TrajectoryQuantities, target: TaskTarget,
+                  wall_clearance: np.ndarray | None = None):
+        """Residual blocks as {name: (T+1, n)} (control: last row zero); wall_clearance: its
+        block if already evaluated (with its Jacobians)."""
         qt = quantities
         T = qt.controls.shape[0]
+        if wall_clearance is None:
+            wall_clearance = (self.walls.residual(qt.held_pos, qt.held_zaxis)
+                              if self.walls is not None else np.zeros((T + 1, 4)))
         blocks = {
             "pos_x": qt.held_pos[:, 0:1] - target.target[0],
             "pos_y": qt.held_pos[:, 1:2] - target.target[1],
@@ -215,8 +229,7 @@ class TaskCost:
             "rjl": np.cosh(qt.q - JOINT_MID) - 1.0,
             "rjv": qt.qd,
             "control": np.vstack([qt.controls, np.zeros((1, 7))]),
-            "wall_clearance": (self.walls.residual(qt.held_pos, qt.held_zaxis)
-                               if self.walls is not None else np.zeros((T + 1, 4))),
+            "wall_clearance": wall_clearance,
         }
         if target.repulsed:
             d = qt.objects_xy[:, list(target.repulsed), :] - target.target[:2]
@@ -246,8 +259,11 @@ class TaskCost:
 
     def total(self, quantities: TrajectoryQuantities, target: TaskTarget) -> float:
         T = quantities.controls.shape[0]
-        blocks = self.residuals(quantities, target)
-        weights = self._weights_over_time(target, T)
+        return self._sum(self.residuals(quantities, target), self._weights_over_time(target, T),
+                         target)
+
+    def _sum(self, blocks: dict[str, np.ndarray], weights: dict[str, np.ndarray],
+             target: TaskTarget) -> float:
         cost = 0.0
         for name, r in blocks.items():
             w = weights[name]
@@ -256,16 +272,20 @@ class TaskCost:
             cost += 0.5 * float(np.sum(w * (r / self.weights.scales[name]) ** 2))
         return cost
 
-    def derivatives(self, quantities: TrajectoryQuantities, target: TaskTarget,
-                    sensor_jac_x: dict[str, np.ndarray], sensor_jac_u: dict[str, np.ndarray]):
-        """Gauss-Newton l_x (T+1, nx), l_u (T, nu), l_xx (T+1, nx, nx), l_uu (T, nu, nu),
-        l_ux (T, nu, nx). sensor_jac_*: {"held_pos", "held_zaxis", "tip_force"} ->
+    def total_and_derivatives(self, quantities: TrajectoryQuantities, target: TaskTarget,
+                              sensor_jac_x: dict[str, np.ndarray],
+                              sensor_jac_u: dict[str, np.ndarray]):
+        """The total cost (as total()), and its Gauss-Newton l_x (T+1, nx), l_u (T, nu),
+        l_xx (T+1, nx, nx), l_uu (T, nu, nu), l_ux (T, nu, nx), from one evaluation of the
+        residuals. sensor_jac_*: {"held_pos", "held_zaxis", "tip_force"} ->
         (T+1, 3, nx) and (T+1, 3, nu). The residuals read from sensors have dense Jacobian
         rows and go through batched products; the others (joint limits and velocities,
         controls, obstacle repulsion) touch one or two columns each and are added in place,
         which keeps their zeros out of the products (0.6-0.7x the time at nx = 44)."""
         T = quantities.controls.shape[0]
-        blocks = self.residuals(quantities, target)
+        wall = (self.walls.residual_and_jacobians(quantities.held_pos, quantities.held_zaxis)
+                if self.walls is not None else None)
+        blocks = self.residuals(quantities, target, None if wall is None else wall[0])
         weights = self._weights_over_time(target, T)
         scales = self.weights.scales
         rows_r, rows_jx, rows_ju, rows_w = [], [], [], []
@@ -289,9 +309,8 @@ class TaskCost:
                 weights["yaw"])
         add("ee_force", blocks["ee_force"], sensor_jac_x["tip_force"],
             sensor_jac_u["tip_force"], weights["ee_force"])
-        if self.walls is not None:
-            r, dr_dpos, dr_dz = self.walls.residual_and_jacobians(quantities.held_pos,
-                                                                  quantities.held_zaxis)
+        if wall is not None:
+            r, dr_dpos, dr_dz = wall
             add("wall_clearance", r,
                 dr_dpos @ jp + dr_dz @ sensor_jac_x["held_zaxis"],
                 dr_dpos @ jpu + dr_dz @ sensor_jac_u["held_zaxis"], weights["wall_clearance"])
@@ -331,4 +350,4 @@ class TaskCost:
                 l_x[:, col:col + 2] += (w_s * r[:, k])[:, None] * j
                 l_xx[:, col:col + 2, col:col + 2] += w_s[:, None, None] * j[:, :, None] * \
                     j[:, None, :]
-        return l_x, l_u, l_xx, l_uu, l_ux
+        return self._sum(blocks, weights, target), (l_x, l_u, l_xx, l_uu, l_ux)

@@ -176,11 +176,10 @@ class ILQR:
         self.X[0] = x0
         A, B, Cx, Cu = self._nominal_and_derivatives()
         derivative_time = time.perf_counter() - start
-        quantities = self._quantities(self.X, self.S, self.U)
-        cost_before = self.cost.total(quantities, target)
-
         t0 = time.perf_counter()
-        k, K = self._backward_coupled(A, B, *self._cost_derivatives(quantities, target, Cx, Cu))
+        cost_before, cost_derivatives = self._cost_derivatives(
+            self._quantities(self.X, self.S, self.U), target, Cx, Cu)
+        k, K = self._backward_coupled(A, B, *cost_derivatives)
         self.K = K
         backward_time = time.perf_counter() - t0
 
@@ -231,20 +230,20 @@ class ILQR:
         return d.sensordata.copy()
 
     def _rollout_nominal(self, on_step=None) -> None:
-        """X, S and the solver warm starts of the nominal controls from X[0], one step at a
-        time (the same steps as mujoco.rollout); on_step(t) after each state X[t]."""
+        """X, S and the solver warm starts of the nominal controls from X[0]: mujoco.rollout
+        from knot to knot (the warm starts are needed there only), straight into X and S;
+        on_step(t) after each knot's state X[t]. The same steps as one rollout, without a
+        Python loop's overhead per step."""
         m, d = self.model, self._rollout_datas[0]
-        mujoco.mj_setState(m, d, self.X[0], FULL_STATE)
-        d.qacc_warmstart[:] = 0.0
-        for t in range(self.T):
-            self._warmstarts[t] = d.qacc_warmstart
-            d.ctrl[:] = self.U[t]
-            mujoco.mj_step(m, d)
-            self.S[t] = d.sensordata
-            mujoco.mj_getState(m, d, self.X[t + 1], FULL_STATE)
+        run = self._rollouts[0].rollout
+        self._warmstarts[0] = 0.0
+        for lo, hi in zip(self._knots[:-1], self._knots[1:], strict=True):
+            run([m], [d], self.X[lo:lo + 1], self.U[None, lo:hi], skip_checks=True,
+                nstep=hi - lo, initial_warmstart=self._warmstarts[lo:lo + 1],
+                state=self.X[None, lo + 1:hi + 1], sensordata=self.S[None, lo:hi])
+            self._warmstarts[hi] = d.qacc_warmstart
             if on_step is not None:
-                on_step(t + 1)
-        self._warmstarts[self.T] = d.qacc_warmstart
+                on_step(hi)
         self.S[-1] = self._terminal_sensors(self.X[-1])
 
     def _quantities(self, X, S, U) -> TrajectoryQuantities:
@@ -261,12 +260,13 @@ class ILQR:
             held_xaxis=S[:, self.sensor[HELD_XAXIS_SENSOR]])
 
     def _cost_derivatives(self, quantities: TrajectoryQuantities, target: TaskTarget, Cx, Cu):
-        """l_x, l_u, l_xx, l_uu, l_ux along the nominal trajectory, through the sensors' C, D."""
+        """The cost, and l_x, l_u, l_xx, l_uu, l_ux along the nominal trajectory, through the
+        sensors' C, D."""
         keys = (("held_pos", HELD_POS_SENSOR), ("held_zaxis", HELD_ZAXIS_SENSOR),
                 ("tip_force", panda.TIP_FORCE_SENSOR), ("held_xaxis", HELD_XAXIS_SENSOR))
         jac_x = {key: Cx[:, self.sensor[name]] for key, name in keys}
         jac_u = {key: Cu[:, self.sensor[name]] for key, name in keys}
-        return self.cost.derivatives(quantities, target, jac_x, jac_u)
+        return self.cost.total_and_derivatives(quantities, target, jac_x, jac_u)
 
     def _fd_at(self, t: int, worker: int):
         """A, B (reduced state) and C, D (sensors) at step t, forward differences, and the
@@ -474,11 +474,10 @@ class ILQR:
         # Buffers kept per state size: fresh arrays of these sizes (MBs) cost page faults.
         if nx not in self._backward_buffers:
             self._backward_buffers[nx] = (
-                np.zeros((T, nx, nz)), np.zeros((T, nz, nx)), np.zeros((T, nz, 1 + nz)),
-                np.zeros((T, nu, 1 + nx)), np.zeros((nx, 1 + nz)))
-        F, F_T, l_all, gains, value_times_F = self._backward_buffers[nx]
+                np.zeros((T, nx, nz)), np.zeros((T, nz, 1 + nz)), np.zeros((T, nu, 1 + nx)),
+                np.zeros((nx, 1 + nz)), np.zeros((nx, nx)))
+        F, l_all, gains, value_times_F, symmetric = self._backward_buffers[nx]
         F[:, :, :nx], F[:, :, nx:] = A, B                            # F = [A B]
-        F_T[:] = F.transpose(0, 2, 1)
         # [l_z | l_zz] per step: the cost's gradient and Hessian over z in one block (its
         # x-u block stays zero: the recursion reads Q's u rows and its x rows' [Q_x | Q_xx]).
         l_all[:, :nx, 0], l_all[:, nx:, 0] = l_x[:T], l_u
@@ -488,12 +487,13 @@ class ILQR:
         factor = np.empty((nu, nu))
         while True:
             V_x, V_xx = l_x[T].copy(), l_xx[T].copy()
-            regularization = self.regularization * np.eye(nu)
+            r = self.regularization
+            regularization = r * np.eye(nu)
             ok = True
             for t in range(T - 1, -1, -1):
                 value_times_F[:, 0] = V_x
                 np.matmul(V_xx, F[t], out=value_times_F[:, 1:])
-                Q = F_T[t] @ value_times_F                           # [Q_z | Q_zz]
+                Q = F[t].T @ value_times_F  # [Q_z | Q_zz]; BLAS reads F[t] transposed
                 Q += l_all[t]
                 Q_uu = Q[nx:, nx + 1:]
                 Q_uu_reg = Q_uu + regularization
@@ -503,15 +503,16 @@ class ILQR:
                     ok = False
                     break
                 Q_u_ux = Q[nx:, :nx + 1]
-                G = np.linalg.inv(Q_uu_reg) @ Q_u_ux
-                M = Q_uu @ G
-                M -= 2.0 * Q_u_ux
-                V = G[:, 1:].T @ M
-                V += Q[:nx, :nx + 1]
+                G = gains[t]
+                np.matmul(np.linalg.inv(Q_uu_reg), Q_u_ux, out=G)
+                # Q_uu G - 2 [Q_u | Q_ux] = -([Q_u | Q_ux] + r G), as (Q_uu + rI) G = [Q_u | Q_ux].
+                M = r * G
+                M += Q_u_ux
+                V = Q[:nx, :nx + 1] - G[:, 1:].T @ M
                 V_x = V[:, 0]
-                V_xx = V[:, 1:] + V[:, 1:].T  # symmetric to rounding: kept so, for Q_uu's factor
+                # Symmetric to rounding: kept so (the asymmetry grows through stiff A otherwise).
+                V_xx = np.add(V[:, 1:], V[:, 1:].T, out=symmetric)
                 V_xx *= 0.5
-                gains[t] = G
             # Non-finite values propagate to the first step's value function: one check.
             if ok and np.all(np.isfinite(V_x)) and np.all(np.isfinite(V_xx)):
                 return -gains[:, :, 0], -gains[:, :, 1:]  # new arrays: the buffer is reused
@@ -526,19 +527,24 @@ class ILQR:
         # linearisation: the objects' rows of A are stiff wherever they rest in contact
         # (entries of several hundred at eps 1e-6), and feeding their predicted deviations
         # back would saturate the torques.
-        arm = self._arm_rows
+        arm, na = self._arm_rows, self._arm_rows.size
         K_arm_T = K[:, :, arm].transpose(0, 2, 1)                 # (T, arm, nu)
-        A_arm_T = A[:, arm][:, :, arm].transpose(0, 2, 1)         # (T, arm, arm)
-        B_arm_T = B[:, arm].transpose(0, 2, 1)                    # (T, nu, arm)
-        feedforward = alphas[None, :, None] * k[:, None, :]       # (T, n, nu)
-        dx = np.zeros((n, arm.size))
-        candidates = np.zeros((n, self.T, self.nu))
+        AB_arm_T = np.empty((self.T, na + self.nu, na))           # [A_arm B_arm]^T
+        AB_arm_T[:, :na] = A[:, arm][:, :, arm].transpose(0, 2, 1)
+        AB_arm_T[:, na:] = B[:, arm].transpose(0, 2, 1)
+        planned = alphas[None, :, None] * k[:, None, :] + self.U[:, None, :]  # (T, n, nu)
+        deviation = np.zeros((n, na + self.nu))                   # [dx | du] per candidate
+        dx, du = deviation[:, :na], deviation[:, na:]
+        candidates_over_time = np.empty((self.T, n, self.nu))
         for t in range(self.T):
-            u = candidates[:, t]
-            np.add(feedforward[t] + dx @ K_arm_T[t], self.U[t], out=u)
+            u = candidates_over_time[t]
+            np.matmul(dx, K_arm_T[t], out=u)
+            u += planned[t]
             np.maximum(u, self.u_low, out=u)   # np.clip costs several times more per call
             np.minimum(u, self.u_high, out=u)
-            dx = dx @ A_arm_T[t] + (u - self.U[t]) @ B_arm_T[t]
+            np.subtract(u, self.U[t], out=du)
+            np.matmul(deviation, AB_arm_T[t], out=dx)
+        candidates = np.ascontiguousarray(candidates_over_time.transpose(1, 0, 2))
         # Backtracking in rounds of one candidate per worker, the largest steps first: the
         # best of the first round that improves is taken (most cycles need one round).
         best, best_cost = None, cost_before

@@ -126,8 +126,8 @@ def test_states_a_fraction_of_a_step_apart_add_up_to_whole_steps():
 
 
 def test_the_nominal_rollout_is_mujocos_rollout_step_for_step(free_space_world):
-    """The optimiser rolls out step by step (so derivatives can start on the way): the states
-    and sensors must be exactly what mujoco.rollout gives."""
+    """The optimiser rolls out knot to knot (so derivatives can start on the way): the states
+    and sensors must be exactly what one mujoco.rollout over the horizon gives."""
     import mujoco
     from mujoco import rollout
 
@@ -143,6 +143,24 @@ def test_the_nominal_rollout_is_mujocos_rollout_step_for_step(free_space_world):
                                          initial_warmstart=np.zeros((1, model.nv)))
     assert np.array_equal(optimizer.X[1:], states[0])
     assert np.array_equal(optimizer.S[:-1], sensors[0])
+
+
+def test_the_cost_the_derivatives_come_with_is_the_total_cost(free_space_world):
+    """The iteration takes the nominal cost from the derivatives' evaluation of the residuals
+    (not a second one): it must be what total() gives, with every residual block active."""
+    optimizer = ILQR(free_space_world, load_weights())
+    x0 = optimizer.full_state(free_space_world.data)
+    target = TaskTarget("PRE_PACK", PRE_PACK_TARGET, yaw_axis=np.array([0.0, 1.0]))
+    optimizer.iterate(x0, target)  # controls that move
+    optimizer.X[0] = x0
+    _, _, C, D = optimizer._nominal_and_derivatives()
+    quantities = optimizer._quantities(optimizer.X, optimizer.S, optimizer.U)
+    cost, (l_x, l_u, l_xx, l_uu, l_ux) = optimizer._cost_derivatives(quantities, target, C, D)
+    assert cost == optimizer.cost.total(quantities, target) > 0.0
+    T, nx, nu = optimizer.T, optimizer.nx, optimizer.nu
+    assert (l_x.shape, l_u.shape, l_xx.shape, l_uu.shape, l_ux.shape) == (
+        (T + 1, nx), (T, nu), (T + 1, nx, nx), (T, nu, nu), (T, nu, nx))
+    optimizer.close()
 
 
 def pressing_on_the_can(scene, options, knots_in_contact: int = 0):
@@ -281,11 +299,17 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
     optimizer = pressing_on_the_can(scene, MPCOptions(threads=1, derivative_interval=10),
                                     knots_in_contact=3).optimizer
     optimizer._nominal_and_derivatives()
-    in_contact = 0
+    in_contact = compared = 0
     for t in range(0, 101, 10):
         *part, touched = optimizer._fd_at(t, 0)
         full, untouched = whole_scene_derivatives(optimizer, t)
         in_contact += bool(touched)
+        if not touched and robot_clearance(optimizer, t) < 1e-4:
+            # On the brink (the press's contact comes and goes by microns): the whole scene's
+            # perturbed steps touch the can that the nominal state does not, and the part model
+            # leaves it out by design. Compared where the contact set is clear.
+            continue
+        compared += 1
         assert untouched == [1] if touched else untouched == [0, 1]
         assert touched == (() if untouched == [0, 1] else (0,))
         # In contact the two models' constraint solves agree to a few 1e-9 (relative), not
@@ -293,8 +317,22 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
         for name, a, b in zip("ABCD", part, full, strict=True):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * max(1.0, np.abs(b).max()),
                                        err_msg=f"{name} at step {t}, contact {touched}")
-    assert in_contact >= 3
+    assert in_contact >= 3 and compared >= 6, (in_contact, compared)
     optimizer.close()
+
+
+def robot_clearance(optimizer, t, distmax=0.01):
+    """The smallest distance between the robot (with the carton) and an object at step t."""
+    import mujoco
+
+    from packitin_mpc.ilqr import FULL_STATE
+
+    m, d = optimizer.model, optimizer._datas[0]
+    mujoco.mj_setState(m, d, optimizer.X[t], FULL_STATE)
+    mujoco.mj_forward(m, d)
+    robot = [g for g in range(m.ngeom) if m.geom_bodyid[g] in optimizer._robot_bodies]
+    objects = [g for g in range(m.ngeom) if m.geom_bodyid[g] in optimizer._object_body_index]
+    return min(mujoco.mj_geomDistance(m, d, a, b, distmax, None) for a in robot for b in objects)
 
 
 def test_the_backward_pass_over_the_coupled_rows_gives_the_whole_states_gains():
@@ -321,7 +359,7 @@ def test_the_backward_pass_over_the_coupled_rows_gives_the_whole_states_gains():
         else:
             assert coupled == set(range(n_arm)) | set(range(half, half + n_arm))
         quantities = optimizer._quantities(optimizer.X, optimizer.S, optimizer.U)
-        derivatives = optimizer._cost_derivatives(quantities, target, C, D)
+        _, derivatives = optimizer._cost_derivatives(quantities, target, C, D)
         regularization = optimizer.regularization
         k, K = optimizer._backward_coupled(A, B, *derivatives)
         optimizer.regularization = regularization

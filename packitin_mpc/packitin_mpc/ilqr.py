@@ -36,6 +36,14 @@ from packitin_mpc.costs import TaskCost, TaskTarget, TrajectoryQuantities, WallC
 from packitin_sim import panda
 from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 
+try:  # numpy's inverse without its Python wrapper: 3 us instead of 9 for Q_uu (7 x 7), per step
+    from numpy.linalg._umath_linalg import inv as _inverse_gufunc
+
+    def _inverse(a: np.ndarray) -> np.ndarray:
+        return _inverse_gufunc(a, signature="d->d")
+except ImportError:  # a numpy without it: the public one
+    _inverse = np.linalg.inv
+
 FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 ALPHAS = (1.0, 0.4, 0.12, 0.03)
 HELD_XAXIS_SENSOR = "held_xaxis"
@@ -504,7 +512,7 @@ class ILQR:
                     break
                 Q_u_ux = Q[nx:, :nx + 1]
                 G = gains[t]
-                np.matmul(np.linalg.inv(Q_uu_reg), Q_u_ux, out=G)
+                np.matmul(_inverse(Q_uu_reg), Q_u_ux, out=G)  # Q_uu_reg is positive definite
                 # Q_uu G - 2 [Q_u | Q_ux] = -([Q_u | Q_ux] + r G), as (Q_uu + rI) G = [Q_u | Q_ux].
                 M = r * G
                 M += Q_u_ux

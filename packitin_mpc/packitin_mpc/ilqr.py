@@ -6,7 +6,7 @@ container objects' positions, with their velocities (x = [q_arm, p_objects, qd_a
 v_objects]); the objects' rotational degrees of freedom are simulated but left out of the
 optimiser state. Per iteration:
 
-1. the nominal controls are rolled out from the current state, step by step;
+1. the nominal controls are rolled out from the current state, from knot to knot;
 2. dynamics and sensor derivatives come from mjd_transitionFD at every k-th step (the paper's
    set-interval derivative skipping) on a thread pool, linearly interpolated in between; the
    pool starts on each knot as soon as the nominal rollout has reached it; each knot is

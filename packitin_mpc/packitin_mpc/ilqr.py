@@ -551,7 +551,7 @@ class ILQR:
             np.maximum(u, self.u_low, out=u)   # np.clip costs several times more per call
             np.minimum(u, self.u_high, out=u)
             np.subtract(u, self.U[t], out=du)
-            np.matmul(deviation, AB_arm_T[t], out=dx)
+            np.matmul(deviation, AB_arm_T[t], out=dx)  # dx is in deviation: numpy buffers it
         candidates = np.ascontiguousarray(candidates_over_time.transpose(1, 0, 2))
         # Backtracking in rounds of one candidate per worker, the largest steps first: the
         # best of the first round that improves is taken (most cycles need one round).

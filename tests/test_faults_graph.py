@@ -9,6 +9,7 @@ run) and asserts what the other nodes do. None depends on the packing succeeding
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import time
@@ -89,18 +90,44 @@ def assert_arm_holds(g, t0: float, seconds: float = 1.0) -> None:
     """From sim time t0 on, the arm holds: it settles (a hold that begins in motion or in
     contact gives a little, through the PD's compliance) and then stays put."""
     w = g.watch
-    w.local.wait_for(lambda: w.sim_time > t0 + seconds, 60.0, "sim time to pass")
+    w.local.wait_for(lambda: w.joints and w.joints[-1][0] > t0 + seconds, 60.0,
+                     "joint states of the hold")
     samples = w.joints_between(t0, t0 + seconds)
     assert len(samples) > 10
     q = np.array([s[1] for s in samples])
     drift = np.abs(q - q[0]).max()
     # A hold at the last good cycle's position (stale object states) moves the arm back by a
     # few centiradians; a robot that did not hold would follow its plan much further.
-    assert drift < 0.1, f"the arm moved {drift:.4f} rad while it should hold"
+    assert drift < 0.1, (f"the arm moved {drift:.4f} rad while it should hold\n"
+                         + timeline(g, t0 - 2.0, t0 + seconds))
     end = np.array([s[1] for s in samples if s[0] > t0 + 0.6 * seconds])
     settled = np.abs(end - end[-1]).max()
     # Pressed against an object, the PD's compliance lets the arm creep by a few mrad.
-    assert settled < 0.015, f"the arm still moved {settled:.4f} rad at the end of the hold"
+    assert settled < 0.015, (f"the arm still moved {settled:.4f} rad at the end of the hold\n"
+                             + timeline(g, t0 - 2.0, t0 + seconds))
+
+
+def timeline(g, t0: float, t1: float) -> str:
+    """What the graph did between sim times t0 and t1, for a failure's message: commands as
+    they arrived (sim time, stamp, points, first point), statuses and the joints every 0.1 s."""
+    w = g.watch
+    rows = []
+    for t, m in list(w.trajectories):
+        if t0 <= t <= t1:
+            kind = "hold" if len(m.points) == 1 else f"plan({len(m.points)})"
+            q = np.round(m.points[0].positions, 3).tolist() if m.points else []
+            rows.append((t, f"{t:8.3f} {kind:9s} stamp {_stamp(m):8.3f} q0 {q}"))
+    for stamp, mode, fault in w.statuses_since(t0):
+        if stamp <= t1:
+            rows.append((stamp, f"{stamp:8.3f} status mode {mode} fault {fault!r}"))
+    last = -math.inf
+    for stamp, q, qd, _ in w.joints_between(t0, t1):
+        if stamp - last >= 0.1:
+            last = stamp
+            rows.append((stamp, f"{stamp:8.3f} joints q {np.round(q, 3).tolist()} "
+                        f"|qd| {np.abs(qd).max():.3f}"))
+    rows.sort(key=lambda r: r[0])
+    return "\n".join(r[1] for r in rows)
 
 
 def _stamp(msg) -> float:
@@ -122,11 +149,16 @@ def test_mpc_killed_mid_insert_the_robot_holds_and_a_restarted_mpc_runs_to_an_ou
     at_insert = wait_insert_or(g, t0)
     t_kill = w.sim_time
     g.kill("mpc", signal.SIGKILL)
-    # The hardware holds within its command timeout of the last plan, and keeps holding.
+    # The hardware holds within its command timeout of the last plan's arrival (itself within
+    # the command timeout of the plan's stamp, or it was refused as stale), and keeps holding.
+    # Compared by the messages' stamps: the watcher's clock can lag the graph's on a loaded
+    # machine.
     held_at = first_hold_after(g, t_kill)
-    assert held_at - t_kill <= COMMAND_TIMEOUT + SLACK, (held_at, t_kill)
+    last_plan = max(_stamp(p) for p in w.plans_since(t0))
+    assert held_at - last_plan <= 2 * COMMAND_TIMEOUT + 0.01, (held_at, last_plan)
     assert_arm_holds(g, held_at + 0.3)
-    assert not w.plans_since(t_kill + SLACK), "plans after the MPC died"
+    late = [_stamp(p) for p in w.plans_since(t0) if _stamp(p) > held_at]
+    assert not late, f"plans after the MPC died, stamped {late} (hold at {held_at:.3f} s)"
 
     g.start("mpc")
     t_restart = w.sim_time
@@ -146,20 +178,27 @@ def test_estimator_killed_the_mpc_holds_and_resumes_when_it_is_back(g):
     wait_insert_or(g, t0)
     t_kill = w.sim_time
     g.kill("estimator", signal.SIGKILL)
-    # Object states go stale: the MPC skips its cycles and holds the last good position.
-    w.local.wait_for(lambda: w.holds_since(t_kill), 30.0, "the MPC's hold")
-    t_stale = w.sim_time
+    # Object states go stale: the MPC skips its cycles and holds the last good position. When
+    # is taken from the messages' stamps (sim time), never from the watcher's clock, which can
+    # lag the graph's by a second on a loaded machine: the estimator's last object states, and
+    # the first hold from a joint state state_timeout newer than those (a hold for another
+    # reason, a late joint state, can come earlier, and plans after it).
+    last_states = lambda: max(t for t, _ in list(w.estimates))
+    stale_holds = lambda: [h for h in w.holds_since(t_kill)
+                           if _stamp(h) >= last_states() + STATE_TIMEOUT]
+    w.local.wait_for(lambda: stale_holds() and w.joints[-1][0] > _stamp(stale_holds()[0]) + 0.5,
+                     30.0, "the MPC's hold")
+    t_dead, t_stale = last_states(), _stamp(stale_holds()[0])
     # The hold is at the last good cycle's position (mpc_node): the arm goes back there and
     # stays.
     assert_arm_holds(g, t_stale + 0.8)
     hold = np.array(w.holds_since(t_kill)[-1].points[0].positions)
     assert np.abs(w.joints[-1][1] - hold).max() < 0.05  # within the PD's give in contact
-    # No plan from a state the last object states are state_timeout older than. By the plans'
-    # stamps (the state's sim time), not by arrival: on a loaded machine a hold for another
-    # reason (a late joint state) can come before the last legitimate plans arrive.
-    last_fresh = t_kill + SLACK + STATE_TIMEOUT
-    stale = [p for p in w.plans_since(t_kill) if _stamp(p) > last_fresh]
-    assert not stale, f"plans from stale object states, stamped {[_stamp(p) for p in stale]}"
+    # No plan from a joint state more than state_timeout newer than the last object states
+    # (the MPC compares the two stamps; 1 ms for their rounding).
+    stale = [_stamp(p) for p in w.plans_since(t0) if _stamp(p) > t_dead + STATE_TIMEOUT + 0.001]
+    assert not stale, (f"plans from stale object states, stamped {stale} (the last object "
+                       f"states at {t_dead:.3f} s)")
 
     g.start("estimator")
     t_restart = w.sim_time

@@ -7,13 +7,16 @@ compares sim-time stamps where the hardware's own timeouts are concerned.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import shutil
 import signal
+import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections import deque
 from pathlib import Path
 
@@ -47,6 +50,13 @@ OVERRIDES = {
     "planner": {"num_samples": 24, "settle_steps": 24, "max_samples": 24,
                 "max_settle_steps": 24},
 }
+# Where a node waits forever once a process was SIGKILLed while it held a lock of Fast DDS's
+# shared-memory transport: the writers that push to its port try to regenerate the port and
+# wait on that lock (eProsima/Fast-DDS#1144, ros2/rmw_fastrtps#695). rclpy publishes with the
+# GIL held, so the whole node stands still. Measured here: 1 in about 75 kills of a subscriber
+# of the hardware's topics froze the hardware. Jazzy's rmw_fastrtps always adds that transport
+# with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (FASTDDS_BUILTIN_TRANSPORTS=UDPv4 is ignored).
+SHM_DEADLOCK = "SharedMemManager::Port::regenerate_port"
 TERMINAL = {TaskStatus.OUTCOME_SUCCESS, TaskStatus.OUTCOME_TIMEOUT,
             TaskStatus.OUTCOME_FORCE_FAILURE, TaskStatus.OUTCOME_OBJECT_DETACHED,
             TaskStatus.OUTCOME_ABORTED}
@@ -107,6 +117,13 @@ class Watch:
 
     def _on_frame(self, msg: MocapFrame) -> None:
         self.frames.append((from_time(msg.header.stamp), [b.valid for b in msg.bodies]))
+
+    def forget(self) -> None:
+        """Drop everything recorded (for a graph started anew, whose sim time starts at 0)."""
+        for records in (self.joints, self.statuses, self.trajectories, self.estimates,
+                        self.frames, self.task):
+            records.clear()
+        self.sim_time = 0.0
 
     # ---- queries -----------------------------------------------------------------------------
     def plans_since(self, sim_time: float) -> list[JointTrajectory]:
@@ -227,19 +244,73 @@ class FaultGraph:
         assert not dead, f"dead: {dead}\n" + "\n".join(
             self.processes.log_text(n)[-3000:] for n in dead)
 
+    def hardware_stalled(self, seconds: float = 3.0) -> bool:
+        """Whether sim time stood still for `seconds` of wall time (the fault tests never
+        pause the hardware, which runs in real time)."""
+        before = self.watch.sim_time
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            if self.watch.sim_time > before:
+                return False
+            time.sleep(0.05)
+        return True
+
+    def native_stacks(self, name: str) -> str:
+        """Every thread's native stack of a node's process (gdb), for a node that hangs."""
+        gdb = shutil.which("gdb")
+        if gdb is None:
+            return "(no gdb on this machine: no stacks)"
+        try:
+            out = subprocess.run([gdb, "-p", str(self.pid(name)), "-batch", "-nx",
+                                  "-ex", "thread apply all bt 25"], capture_output=True,
+                                 text=True, timeout=120)
+        except (OSError, subprocess.SubprocessError) as error:
+            return f"(gdb failed: {error})"
+        return out.stdout + out.stderr
+
+    def dds_deadlocked(self) -> dict[str, str]:
+        """The nodes stuck in Fast DDS's shared-memory deadlock (see SHM_DEADLOCK), each with
+        its stacks: a thread in that frame in two looks a second apart."""
+        first = {name: self.native_stacks(name) for name in self.processes.running()}
+        time.sleep(1.0)
+        return {name: stacks for name, stacks in
+                ((name, self.native_stacks(name)) for name in first if SHM_DEADLOCK in first[name])
+                if SHM_DEADLOCK in stacks}
+
+    def restart_all(self) -> None:
+        """Every node killed and started anew, the watcher's records dropped (the new
+        hardware's sim time starts at 0)."""
+        for name in self.processes.running():
+            self.processes.stop(name, signal.SIGKILL)
+        self.watch.forget()
+        for spec in graph.NODES:
+            self.start(spec.name)
+        self.local.wait_for(lambda: self.watch.estimates and self.watch.sim_time > 0, 60.0,
+                            "the graph after its restart")
+
     def restore(self) -> list[str]:
-        """Restart every node that is not running (a test that failed before its restart must
-        not take the tests after it down with it); returns their names."""
+        """Restart every node that is not running, and the whole graph if the hardware
+        stopped advancing sim time (its stacks saved beside the logs first): a test that
+        failed before its restart must not take the tests after it down with it. Returns the
+        names of those restarted, a stalled hardware as "hardware (stalled)"."""
         alive = self.alive()
-        missing = [spec.name for spec in graph.NODES if not alive.get(spec.name, False)]
-        for name in missing:
+        dead = [spec.name for spec in graph.NODES if not alive.get(spec.name, False)]
+        if "hardware" not in dead and self.hardware_stalled():
+            stacks = self.native_stacks("hardware")
+            path = self.processes.log_dir / f"hardware_stalled_{time.time():.0f}.stacks.txt"
+            path.write_text(stacks)
+            sys.__stderr__.write(f"\n---- the hardware stopped advancing sim time; its "
+                                 f"threads ({path}) ----\n{stacks[-20000:]}\n")
+            self.restart_all()
+            return [*dead, "hardware (stalled)"]
+        for name in dead:
             if name in alive:
                 self.processes.stop(name, signal.SIGKILL)
             self.start(name)
-        if missing:
+        if dead:
             self.local.wait_for(lambda: self.watch.estimates and self.watch.sim_time > 0, 60.0,
-                                "the graph after restarting " + ", ".join(missing))
-        return missing
+                                "the graph after restarting " + ", ".join(dead))
+        return dead
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         self.processes.stop(name, sig, timeout=10.0)
@@ -264,6 +335,35 @@ class FaultGraph:
 
     def close(self) -> str:
         return self.graph.close()
+
+
+def rerun_after_a_dds_deadlock(test):
+    """Run a fault test (its one argument the FaultGraph, `g`) again, once, on a graph started
+    anew, when it failed while a node was stuck in Fast DDS's shared-memory deadlock (see
+    SHM_DEADLOCK): that is upstream's, not the behaviour under test. A second failure, or any
+    failure without that deadlock, fails the test."""
+
+    @functools.wraps(test)
+    def run(g, **fixtures):
+        try:
+            return test(g, **fixtures)
+        except Exception as error:
+            stuck = g.dds_deadlocked()
+            if not stuck:
+                raise
+            for name, stacks in stuck.items():
+                (g.processes.log_dir / f"{name}_dds_deadlock_{time.time():.0f}.stacks.txt"
+                 ).write_text(stacks)
+            warnings.warn(f"{test.__name__}: run again on a new graph after it failed "
+                          f"({type(error).__name__}: {str(error)[:200]}) while {sorted(stuck)} "
+                          f"waited in Fast DDS's {SHM_DEADLOCK}", stacklevel=1)
+            g.restart_all()
+            if "tmp_path" in fixtures:  # the first run's files stay as they were
+                fixtures["tmp_path"] = fixtures["tmp_path"] / "rerun"
+                fixtures["tmp_path"].mkdir()
+            return test(g, **fixtures)
+
+    return run
 
 
 def fault_graph_fixture(request, tmp_path_factory, overrides: dict | None = None):

@@ -18,7 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fault_injection import GOAL_DONE, TERMINAL, fault_graph_fixture
+from fault_injection import (
+    GOAL_DONE,
+    TERMINAL,
+    fault_graph_fixture,
+    rerun_after_a_dds_deadlock,
+)
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
@@ -49,9 +54,8 @@ def faults(request, tmp_path_factory):
 def g(faults):
     faults.restore()
     yield faults
-    died = [name for name, up in faults.alive().items() if not up]
-    faults.restore()
-    assert not died, f"{died} died during the test"
+    restarted = faults.restore()
+    assert not restarted, f"{restarted} died during the test"
 
 
 def start_run(g, time_limit: float):
@@ -143,6 +147,7 @@ def first_hold_after(g, t: float, timeout: float = 30.0) -> float:
 
 
 # ---- node death and restart ------------------------------------------------------------------
+@rerun_after_a_dds_deadlock
 def test_mpc_killed_mid_insert_the_robot_holds_and_a_restarted_mpc_runs_to_an_outcome(g):
     w = g.watch
     handle, t0 = start_run(g, time_limit=30.0)
@@ -172,6 +177,7 @@ def test_mpc_killed_mid_insert_the_robot_holds_and_a_restarted_mpc_runs_to_an_ou
           f"{result.result.message}")
 
 
+@rerun_after_a_dds_deadlock
 def test_estimator_killed_the_mpc_holds_and_resumes_when_it_is_back(g):
     w = g.watch
     handle, t0 = start_run(g, time_limit=60.0)
@@ -214,6 +220,7 @@ def test_estimator_killed_the_mpc_holds_and_resumes_when_it_is_back(g):
                      in g.processes.log_text("mpc"), 10.0, "the MPC's resubscription warning")
 
 
+@rerun_after_a_dds_deadlock
 def test_planner_killed_the_run_goes_on_and_a_restarted_planner_answers(g):
     w = g.watch
     handle, t0 = start_run(g, time_limit=60.0)
@@ -248,6 +255,7 @@ def test_planner_killed_the_run_goes_on_and_a_restarted_planner_answers(g):
 
 
 # ---- perception blackout ---------------------------------------------------------------------
+@rerun_after_a_dds_deadlock
 def test_a_2_s_mocap_blackout_is_predicted_through_and_the_run_ends_with_an_outcome(g):
     w = g.watch
     handle, t0 = start_run(g, time_limit=8.0)
@@ -287,6 +295,7 @@ def test_a_2_s_mocap_blackout_is_predicted_through_and_the_run_ends_with_an_outc
 
 
 # ---- deadline overrun ------------------------------------------------------------------------
+@rerun_after_a_dds_deadlock
 def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
     w = g.watch
     handle, t0 = start_run(g, time_limit=60.0)
@@ -389,6 +398,7 @@ def _wait_until_flushed(bag: Path, topics, timeout: float = 30.0) -> None:
                 f"{timeout:.0f} s")
 
 
+@rerun_after_a_dds_deadlock
 def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_path):
     bag = tmp_path / "killed"
     handle, _ = start_run(g, time_limit=60.0)
@@ -407,6 +417,7 @@ def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_
     end_run(g, handle)
 
 
+@rerun_after_a_dds_deadlock
 def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path):
     bag = tmp_path / "stopped"
     handle, _ = start_run(g, time_limit=60.0)
@@ -425,6 +436,7 @@ def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path)
     end_run(g, handle)
 
 
+@rerun_after_a_dds_deadlock
 def test_the_joint_limits_hold_throughout(g):
     """Over everything above: no joint state ever beyond the limits (holds included)."""
     q = np.array([j[1] for j in list(g.watch.joints)])

@@ -115,3 +115,49 @@ def test_nodes_stop_when_the_process_that_started_them_is_killed(tmp_path):
             os.kill(child, signal.SIGKILL)
         except (ProcessLookupError, UnboundLocalError):
             pass
+
+
+class _GraphAfterAFailure:
+    """What rerun_after_a_dds_deadlock asks of the fault graph, with the deadlock's finding
+    given: the finding itself is gdb's (FaultGraph.dds_deadlocked)."""
+
+    def __init__(self, tmp_path, stuck: dict[str, str]):
+        self.processes = type("Processes", (), {"log_dir": tmp_path})()
+        self.stuck, self.restarts = stuck, 0
+
+    def dds_deadlocked(self):
+        return self.stuck
+
+    def restart_all(self):
+        self.restarts += 1
+
+
+def test_a_fault_test_runs_again_only_after_the_dds_deadlock(tmp_path):
+    import pytest
+    from fault_injection import SHM_DEADLOCK, rerun_after_a_dds_deadlock
+
+    runs = []
+
+    @rerun_after_a_dds_deadlock
+    def fails_once(g, tmp_path):
+        runs.append(tmp_path)
+        assert len(runs) > 1, "the first run fails"
+
+    g = _GraphAfterAFailure(tmp_path, {"hardware": f"#5 {SHM_DEADLOCK}()"})
+    with pytest.warns(UserWarning, match="run again on a new graph"):
+        fails_once(g, tmp_path=tmp_path)
+    assert g.restarts == 1 and runs == [tmp_path, tmp_path / "rerun"]
+    assert list(tmp_path.glob("hardware_dds_deadlock_*.stacks.txt"))
+
+    # Without the deadlock, or failing again after the rerun, the failure stands.
+    runs.clear()
+    with pytest.raises(AssertionError, match="the first run fails"):
+        fails_once(_GraphAfterAFailure(tmp_path, {}), tmp_path=tmp_path)
+    assert len(runs) == 1
+
+    @rerun_after_a_dds_deadlock
+    def always_fails(g):
+        raise AssertionError("broken")
+
+    with pytest.warns(UserWarning), pytest.raises(AssertionError, match="broken"):
+        always_fails(_GraphAfterAFailure(tmp_path / "rerun", {"mpc": SHM_DEADLOCK}))

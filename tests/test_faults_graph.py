@@ -420,8 +420,12 @@ def test_recorder_killed_mid_run_reads_back_up_to_its_last_flushed_chunk(g, tmp_
 @rerun_after_a_dds_deadlock
 def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path):
     bag = tmp_path / "stopped"
+    topics = ("/joint_states", "/joint_trajectory", "/mpc/status", "/scene")
     handle, _ = start_run(g, time_limit=60.0)
     _start_recorder(g, bag)
+    # Subscribed is not matched: on a loaded machine the MPC's writers can take seconds to
+    # match a new reader (once in CI the bag of a SIGINT after 5 plans had none of the MPC's).
+    _wait_until_flushed(bag, topics, timeout=60.0)
     # Mid-run: a few more plans while it records (a wait in sim time, not a fixed sleep).
     w, t_recording = g.watch, g.watch.sim_time
     w.local.wait_for(lambda: len(w.plans_since(t_recording + 0.5)) >= 5, 60.0,
@@ -430,7 +434,7 @@ def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path)
         g.processes.log_text("recorder")
     assert recorder.bag_is_complete(bag)
     counts = _read_back(bag)
-    for topic in ("/joint_states", "/joint_trajectory", "/mpc/status", "/scene"):
+    for topic in topics:
         assert counts[topic] > 0, topic
     assert counts["/scene"] == 1
     end_run(g, handle)

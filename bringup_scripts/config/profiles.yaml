@@ -10,6 +10,8 @@ realistic:  # what the paper's hardware had and its simulation did not (its Tabl
   hardware:
     held_mode: suction          # lets go beyond 40 N pull-off or 2 Nm about the tip
     mocap.occlusion: true       # the arm and the held object hide objects from the cameras
+    mocap.min_rays_start: 3     # OptiTrack Motive's reconstruction defaults: a body is
+    mocap.min_rays_continue: 2  # found by 3 cameras, kept while 2 see it
     mocap.position_noise: 0.001  # m, OptiTrack-like
     mocap.rotation_noise: 0.005  # rad
     mismatch.enabled: true      # emulated masses and frictions off the models' by up to 20 %

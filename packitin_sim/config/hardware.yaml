@@ -38,6 +38,8 @@ hardware:
     mocap:
       cameras: [0.0]           # x,y,z,x,y,z,... ; [0.0] = six cameras on a ring above the container
       occlusion: true
+      min_rays_start: 1        # cameras that must see a lost body to find it again
+      min_rays_continue: 1     # cameras that must see a tracked body to keep it
       position_noise: 0.0      # m
       rotation_noise: 0.0      # rad
       seed: 0

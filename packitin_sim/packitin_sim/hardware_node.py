@@ -128,6 +128,12 @@ class HardwareNode(Node):
             cameras=p("mocap.cameras", [0.0], "camera positions x,y,z,x,y,z,... in the world; "
                       "[0.0] = six on a ring above the container"),
             occlusion=p("mocap.occlusion", True, "mark bodies that no camera sees invalid"),
+            min_rays_start=p("mocap.min_rays_start", 1, "cameras that must see a lost body for "
+                             "it to be found (OptiTrack Motive's minimum rays to start)",
+                             low=1, high=64),
+            min_rays_continue=p("mocap.min_rays_continue", 1, "cameras that must see a "
+                                "tracked body for it to stay tracked (minimum rays to "
+                                "continue)", low=1, high=64),
             position_noise=p("mocap.position_noise", 0.0, "m, std of position noise", low=0.0,
                              high=0.1),
             rotation_noise=p("mocap.rotation_noise", 0.0, "rad, std of rotation noise",
@@ -223,7 +229,8 @@ class HardwareNode(Node):
         world.data.time = previous_time
         self.mocap = MocapSystem(world.model, tracked, occluders, cameras.reshape(-1, 3),
                                  float(prm["position_noise"]), float(prm["rotation_noise"]),
-                                 bool(prm["occlusion"]), int(prm["mocap_seed"]))
+                                 bool(prm["occlusion"]), int(prm["mocap_seed"]),
+                                 int(prm["min_rays_start"]), int(prm["min_rays_continue"]))
         self.rates = {k: Rate(float(prm[k])) for k in (
             "joint_state_rate", "clock_rate", "wrench_rate", "mocap_rate", "ground_truth_rate",
             "status_rate")}

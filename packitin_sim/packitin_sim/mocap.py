@@ -36,7 +36,8 @@ class MocapSystem:
     def __init__(self, model: mujoco.MjModel, tracked_bodies: list[str],
                  occluder_bodies: list[str], camera_positions: np.ndarray,
                  position_noise: float = 0.0, rotation_noise: float = 0.0,
-                 occlusion: bool = True, seed: int = 0):
+                 occlusion: bool = True, seed: int = 0, min_rays_start: int = 1,
+                 min_rays_continue: int = 1):
         self.model = model
         self.names = list(tracked_bodies)
         self.body_ids = np.array([_body_id(model, n) for n in self.names], dtype=int)
@@ -51,6 +52,15 @@ class MocapSystem:
                     break
                 body = int(model.body_parentid[body])
         self.cameras = np.asarray(camera_positions, dtype=float).reshape(-1, 3)
+        # As OptiTrack's Motive reconstructs (its "minimum rays to start / to continue"): a
+        # body is found when that many cameras see it and kept while fewer still do.
+        for name, rays in (("min_rays_start", min_rays_start),
+                           ("min_rays_continue", min_rays_continue)):
+            if not 1 <= int(rays) <= len(self.cameras):
+                raise ValueError(f"{name} must be from 1 to the {len(self.cameras)} cameras, "
+                                 f"not {rays}")
+        self.min_rays_start, self.min_rays_continue = int(min_rays_start), int(min_rays_continue)
+        self._tracked = np.zeros(len(self.names), dtype=bool)
         self.position_noise = float(position_noise)
         self.rotation_noise = float(rotation_noise)
         self.occlusion = occlusion
@@ -59,12 +69,15 @@ class MocapSystem:
         self._last_quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.names), 1))
 
     def is_seen(self, data: mujoco.MjData, index: int) -> bool:
-        """True when some camera's ray to the body's centre reaches it unblocked."""
+        """True when enough cameras' rays to the body's centre reach it unblocked:
+        min_rays_continue if it was seen in the last frame read, else min_rays_start."""
         if not self.occlusion:
             return True
+        needed = self.min_rays_continue if self._tracked[index] else self.min_rays_start
         body = int(self.body_ids[index])
         target = data.xpos[body]
         geom_id = np.zeros(1, dtype=np.int32)
+        seeing = 0
         for camera in self.cameras:
             direction = target - camera
             distance = float(np.linalg.norm(direction))
@@ -73,14 +86,17 @@ class MocapSystem:
                                 geom_id)
             blocked = hit >= 0 and hit < distance and self._occluder_geom[geom_id[0]]
             if not blocked:
-                return True
+                seeing += 1
+                if seeing >= needed:
+                    return True
         return False
 
     def read(self, data: mujoco.MjData) -> list[MocapBodyReading]:
         readings = []
         for i, name in enumerate(self.names):
             body = int(self.body_ids[i])
-            if self.is_seen(data, i):
+            seen = self._tracked[i] = self.is_seen(data, i)
+            if seen:
                 pos = data.xpos[body].copy()
                 quat = data.xquat[body].copy()
                 if self.position_noise > 0:

@@ -68,3 +68,35 @@ def test_noise_is_seeded_and_of_the_configured_size():
     np.testing.assert_array_equal(reads[0], reads[1])
     error = reads[0] - world.object_pose("soup_can")[0]
     assert 0.0015 < error.std() < 0.0025
+
+
+def test_a_body_is_found_with_min_rays_start_cameras_and_kept_with_min_rays_continue():
+    import mujoco
+    import pytest
+
+    world = world_with_can_under_the_held_object()
+    # Three cameras overhead, whose rays to the tuna can pass through the held carton, and two
+    # low at the sides that see under it.
+    cameras = np.array([[0.49, 0.0, 2.5], [0.51, 0.01, 2.5], [0.5, -0.01, 2.5],
+                        [0.5, -1.5, 0.3], [0.5, 1.5, 0.3]])
+    tuna = world.object_names.index("tuna_can")
+    adr = world.object_qpos[tuna]
+    under_the_carton = world.data.qpos[adr:adr + 3].copy()
+
+    def move_tuna(xy):
+        world.data.qpos[adr:adr + 2] = xy
+        mujoco.mj_forward(world.model, world.data)
+
+    # Under the carton two cameras see it: enough to keep it, not to find it.
+    assert mocap_of(world, cameras, min_rays_start=2).read(world.data)[tuna].valid
+    lost = mocap_of(world, cameras, min_rays_start=3, min_rays_continue=2)
+    assert not lost.read(world.data)[tuna].valid
+    move_tuna((0.62, -0.09))  # in the open: all five see it
+    tracked = mocap_of(world, cameras, min_rays_start=3, min_rays_continue=2)
+    assert tracked.read(world.data)[tuna].valid and lost.read(world.data)[tuna].valid
+    move_tuna(under_the_carton[:2])
+    assert tracked.read(world.data)[tuna].valid  # kept with two
+    assert not mocap_of(world, cameras, min_rays_start=3, min_rays_continue=3).read(
+        world.data)[tuna].valid
+    with pytest.raises(ValueError, match="min_rays_start must be from 1 to the 5 cameras"):
+        mocap_of(world, cameras, min_rays_start=6)

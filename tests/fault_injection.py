@@ -147,6 +147,23 @@ class Watch:
         fields = {"num_samples": 16, "settle_steps": 16, "seed": 1, **fields}
         return self.local.call(self.planner, PlanPlacement.Request(**fields), timeout)
 
+    def wait_for_planner(self, timeout: float = 90.0) -> None:
+        """Until /plan_placement plans: the watcher's first estimates can come before the
+        planner's (once in CI the first test's request came 0.3 s after the planner's scene
+        and 2 s before its first object states)."""
+        deadline = time.monotonic() + timeout
+        why = "no answer"
+        while time.monotonic() < deadline:
+            if not self.planner.wait_for_service(timeout_sec=5.0):
+                continue
+            response = self.local.call(self.planner, PlanPlacement.Request(
+                num_samples=1, settle_steps=1, seed=1), 30.0)
+            if response.success:
+                return
+            why = response.message
+            time.sleep(0.25)
+        pytest.fail(f"the planner did not plan within {timeout:.0f} s: {why}")
+
     def reset_scene(self, settle: float = 0.5, timeout: float = 60.0) -> float:
         """The hardware back at the module's scene (robot at home, the held object in the
         gripper): a run that packed leaves the held object on the base, where the next goal
@@ -223,6 +240,7 @@ class FaultGraph:
             self.local = self.graph.local
             self.local.wait_for(lambda: self.watch.joints and self.watch.estimates, 60.0,
                                 "joint states and estimates at the watcher")
+            self.watch.wait_for_planner()
         except BaseException:
             print(self.graph.close())  # never leave the processes behind
             raise
@@ -287,6 +305,7 @@ class FaultGraph:
             self.start(spec.name)
         self.local.wait_for(lambda: self.watch.estimates and self.watch.sim_time > 0, 60.0,
                             "the graph after its restart")
+        self.watch.wait_for_planner()
 
     def restore(self) -> list[str]:
         """Restart every node that is not running, and the whole graph if the hardware

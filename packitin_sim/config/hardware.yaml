@@ -40,6 +40,8 @@ hardware:
       occlusion: true
       min_rays_start: 1        # cameras that must see a lost body to find it again
       min_rays_continue: 1     # cameras that must see a tracked body to keep it
+      markers_on_top: false    # look at each body's top face (its markers), not its centre
+      opaque_static: false     # the container's walls block the view (false: seen through)
       position_noise: 0.0      # m
       rotation_noise: 0.0      # rad
       seed: 0

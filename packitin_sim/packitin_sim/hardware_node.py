@@ -134,6 +134,10 @@ class HardwareNode(Node):
             min_rays_continue=p("mocap.min_rays_continue", 1, "cameras that must see a "
                                 "tracked body for it to stay tracked (minimum rays to "
                                 "continue)", low=1, high=64),
+            markers_on_top=p("mocap.markers_on_top", False, "cameras look at the centre of "
+                             "each body's top face (where its markers sit), not its centre"),
+            opaque_static=p("mocap.opaque_static", False, "the container's walls and the "
+                            "floor block the cameras' view (false: seen through)"),
             position_noise=p("mocap.position_noise", 0.0, "m, std of position noise", low=0.0,
                              high=0.1),
             rotation_noise=p("mocap.rotation_noise", 0.0, "rad, std of rotation noise",
@@ -230,7 +234,8 @@ class HardwareNode(Node):
         self.mocap = MocapSystem(world.model, tracked, occluders, cameras.reshape(-1, 3),
                                  float(prm["position_noise"]), float(prm["rotation_noise"]),
                                  bool(prm["occlusion"]), int(prm["mocap_seed"]),
-                                 int(prm["min_rays_start"]), int(prm["min_rays_continue"]))
+                                 int(prm["min_rays_start"]), int(prm["min_rays_continue"]),
+                                 bool(prm["markers_on_top"]), bool(prm["opaque_static"]))
         self.rates = {k: Rate(float(prm[k])) for k in (
             "joint_state_rate", "clock_rate", "wrench_rate", "mocap_rate", "ground_truth_rate",
             "status_rate")}

@@ -37,7 +37,8 @@ class MocapSystem:
                  occluder_bodies: list[str], camera_positions: np.ndarray,
                  position_noise: float = 0.0, rotation_noise: float = 0.0,
                  occlusion: bool = True, seed: int = 0, min_rays_start: int = 1,
-                 min_rays_continue: int = 1):
+                 min_rays_continue: int = 1, markers_on_top: bool = False,
+                 opaque_static: bool = False):
         self.model = model
         self.names = list(tracked_bodies)
         self.body_ids = np.array([_body_id(model, n) for n in self.names], dtype=int)
@@ -51,6 +52,17 @@ class MocapSystem:
                     self._occluder_geom[geom] = True
                     break
                 body = int(model.body_parentid[body])
+        # Static geoms (the container's walls, the floor) block the view too, or cameras look
+        # through them.
+        self.opaque_static = bool(opaque_static)
+        if self.opaque_static:
+            self._occluder_geom |= model.body_weldid[model.geom_bodyid] == 0
+        # Where the cameras look: the body's centre, or the centre of its top face (where an
+        # OptiTrack rigid body's markers sit), in the body's frame.
+        self._marker_offset = np.zeros((len(self.names), 3))
+        if markers_on_top:
+            for i, body in enumerate(self.body_ids):
+                self._marker_offset[i, 2] = _top_height(model, int(body))
         self.cameras = np.asarray(camera_positions, dtype=float).reshape(-1, 3)
         # As OptiTrack's Motive reconstructs (its "minimum rays to start / to continue"): a
         # body is found when that many cameras see it and kept while fewer still do.
@@ -75,15 +87,14 @@ class MocapSystem:
             return True
         needed = self.min_rays_continue if self._tracked[index] else self.min_rays_start
         body = int(self.body_ids[index])
-        target = data.xpos[body]
+        target = data.xpos[body] + data.xmat[body].reshape(3, 3) @ self._marker_offset[index]
         geom_id = np.zeros(1, dtype=np.int32)
         seeing = 0
         for camera in self.cameras:
             direction = target - camera
             distance = float(np.linalg.norm(direction))
-            # Static geoms (floor, container) are skipped: cameras look over the walls.
-            hit = mujoco.mj_ray(self.model, data, camera, direction / distance, None, 0, body,
-                                geom_id)
+            hit = mujoco.mj_ray(self.model, data, camera, direction / distance, None,
+                                int(self.opaque_static), body, geom_id)
             blocked = hit >= 0 and hit < distance and self._occluder_geom[geom_id[0]]
             if not blocked:
                 seeing += 1
@@ -136,6 +147,20 @@ def check_pose(name: str, pos, quat, tolerance: float) -> tuple[np.ndarray, np.n
         raise PoseError("quaternion_norm", f"{name}: quaternion norm {norm:.4f} is not 1 "
                         f"(tolerance {tolerance})")
     return pos.copy(), quat / norm
+
+
+def _top_height(model: mujoco.MjModel, body: int) -> float:
+    """Height of the body's top (the highest corner of its geoms' boxes) over its origin, in
+    its own frame; a hair below, so that a ray to it ends inside the body's own geom."""
+    top = 0.0
+    for geom in np.flatnonzero(model.geom_bodyid == body):
+        centre, half = model.geom_aabb[geom, :3], model.geom_aabb[geom, 3:]
+        corners = centre + half * np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, model.geom_quat[geom])
+        z = corners @ rotation.reshape(3, 3).T[:, 2] + model.geom_pos[geom, 2]
+        top = max(top, float(z.max()))
+    return max(0.0, top - 1e-3)
 
 
 def _body_id(model: mujoco.MjModel, name: str) -> int:

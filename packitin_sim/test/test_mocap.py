@@ -100,3 +100,34 @@ def test_a_body_is_found_with_min_rays_start_cameras_and_kept_with_min_rays_cont
         world.data)[tuna].valid
     with pytest.raises(ValueError, match="min_rays_start must be from 1 to the 5 cameras"):
         mocap_of(world, cameras, min_rays_start=6)
+
+
+def test_opaque_container_walls_hide_what_a_low_camera_sees_through_them():
+    # The tuna can stands 4.5 cm inside the container's -y wall (15 cm high); a camera low
+    # beyond that wall looks at it through the wall, one overhead over it.
+    world = World(hand_built_scene([(catalogue_object("tuna_can"), (0.55, -0.09))]),
+                  WorldOptions())
+    low, overhead = np.array([[0.55, -1.5, 0.5]]), np.array([[0.55, -0.09, 2.5]])
+    tuna = world.object_names.index("tuna_can")
+    assert mocap_of(world, low).read(world.data)[tuna].valid  # walls seen through
+    assert not mocap_of(world, low, opaque_static=True).read(world.data)[tuna].valid
+    assert mocap_of(world, overhead, opaque_static=True).read(world.data)[tuna].valid
+
+
+def test_markers_on_top_are_looked_at_on_the_top_face():
+    from packitin_sim.mocap import _top_height
+
+    world = world_with_can_under_the_held_object()
+    for name in ("tuna_can", "soup_can"):
+        height = catalogue_object(name).size[1]  # a cylinder's (radius, height)
+        body = world.model.body(name).id
+        assert abs(_top_height(world.model, body) - (0.5 * height - 1e-3)) < 1e-6
+    # The soup can (10 cm high) just inside the -y wall (15 cm), a camera beyond the wall
+    # high enough to see the can's top face over it, not its centre.
+    world = World(hand_built_scene([(catalogue_object("soup_can"), (0.55, -0.085))]),
+                  WorldOptions())
+    beyond = np.array([[0.55, -1.5, 2.0]])
+    soup = world.object_names.index("soup_can")
+    assert not mocap_of(world, beyond, opaque_static=True).read(world.data)[soup].valid
+    assert mocap_of(world, beyond, opaque_static=True, markers_on_top=True).read(
+        world.data)[soup].valid

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The PackItIn demo: pack the carton into a generated, partly full crate, in simulation.
 
-    demo.py [--out DIR] [--seed N] [--profile ideal|realistic] [--method packitin]
+    demo.py [--out DIR] [--seed N] [--profile ideal|realistic|realistic_occluded]
+            [--method packitin]
             [--params graph.yaml] [--realtime] [--no-video]
 
 Starts the whole graph as processes (MuJoCo hardware, estimator, planner, MPC, recorder) on
@@ -41,7 +42,8 @@ def parse_args(argv):
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
     parser.add_argument("--seed", type=int, default=6,
                         help="generated scene (6: one the system packs; see README, Benchmarks)")
-    parser.add_argument("--profile", default="ideal", help="ideal | realistic (profiles.yaml)")
+    parser.add_argument("--profile", default="ideal",
+                        help="ideal | realistic | realistic_occluded (profiles.yaml)")
     parser.add_argument("--method", default="packitin",
                         help="packitin | uninformed_physics | uninformed_pose")
     parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")

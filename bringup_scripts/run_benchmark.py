@@ -2,7 +2,8 @@
 """The paper's simulation experiment through the real node graph: PackItIn and its baselines.
 
     run_benchmark.py [--scenes 100] [--seed 0] [--methods packitin uninformed_physics
-                     uninformed_pose] [--profile ideal|realistic] [--workers 1] [--out DIR]
+                     uninformed_pose] [--profile ideal|realistic|realistic_occluded]
+                     [--workers 1] [--out DIR]
                      [--bags] [--free-space reduced|none] [--mode lockstep|realtime]
                      [--time-limit 20] [--params YAML]
 

@@ -16,3 +16,15 @@ realistic:  # what the paper's hardware had and its simulation did not (its Tabl
     mocap.rotation_noise: 0.005  # rad
     mismatch.enabled: true      # emulated masses and frictions off the models' by up to 20 %
     safety.force_limit: 40.0    # N at the end effector stops the robot (a force failure)
+realistic_occluded:  # realistic, with the mocap's view blocked by the container's walls too
+  hardware:
+    held_mode: suction
+    mocap.occlusion: true
+    mocap.min_rays_start: 3
+    mocap.min_rays_continue: 2
+    mocap.markers_on_top: true  # rays to each body's top face, where its markers sit
+    mocap.opaque_static: true   # the container's walls hide what is behind them
+    mocap.position_noise: 0.001
+    mocap.rotation_noise: 0.005
+    mismatch.enabled: true
+    safety.force_limit: 40.0

@@ -289,11 +289,13 @@ class FaultGraph:
     def dds_deadlocked(self) -> dict[str, str]:
         """The nodes stuck in Fast DDS's shared-memory deadlock (see SHM_DEADLOCK), each with
         its stacks: a thread in that frame in two looks a second apart."""
-        first = {name: self.native_stacks(name) for name in self.processes.running()}
+        suspects = [name for name in self.processes.running()
+                    if SHM_DEADLOCK in self.native_stacks(name)]
+        if not suspects:
+            return {}
         time.sleep(1.0)
-        return {name: stacks for name, stacks in
-                ((name, self.native_stacks(name)) for name in first if SHM_DEADLOCK in first[name])
-                if SHM_DEADLOCK in stacks}
+        again = {name: self.native_stacks(name) for name in suspects}
+        return {name: stacks for name, stacks in again.items() if SHM_DEADLOCK in stacks}
 
     def restart_all(self) -> None:
         """Every node killed and started anew, the watcher's records dropped (the new

@@ -81,8 +81,9 @@ class MocapSystem:
         self._last_quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.names), 1))
 
     def is_seen(self, data: mujoco.MjData, index: int) -> bool:
-        """True when enough cameras' rays to the body's centre reach it unblocked:
-        min_rays_continue if it was seen in the last frame read, else min_rays_start."""
+        """True when enough cameras' rays to the body (its centre, or its top face with
+        markers_on_top) reach it unblocked: min_rays_continue if it was seen in the last frame
+        read, else min_rays_start."""
         if not self.occlusion:
             return True
         needed = self.min_rays_continue if self._tracked[index] else self.min_rays_start

@@ -7,7 +7,7 @@ ideal:  # the paper's simulation: rigid pump, every object seen exactly, no mode
     mismatch.enabled: false
     safety.force_limit: 0.0
 realistic:  # what the paper's hardware had and its simulation did not (its Table I)
-  hardware:
+  hardware: &realistic_hardware
     held_mode: suction          # lets go beyond 40 N pull-off or 2 Nm about the tip
     mocap.occlusion: true       # the arm and the held object hide objects from the cameras
     mocap.min_rays_start: 3     # OptiTrack Motive's reconstruction defaults: a body is
@@ -18,13 +18,6 @@ realistic:  # what the paper's hardware had and its simulation did not (its Tabl
     safety.force_limit: 40.0    # N at the end effector stops the robot (a force failure)
 realistic_occluded:  # realistic, with the mocap's view blocked by the container's walls too
   hardware:
-    held_mode: suction
-    mocap.occlusion: true
-    mocap.min_rays_start: 3
-    mocap.min_rays_continue: 2
+    <<: *realistic_hardware
     mocap.markers_on_top: true  # rays to each body's top face, where its markers sit
     mocap.opaque_static: true   # the container's walls hide what is behind them
-    mocap.position_noise: 0.001
-    mocap.rotation_noise: 0.005
-    mismatch.enabled: true
-    safety.force_limit: 40.0

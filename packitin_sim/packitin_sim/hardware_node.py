@@ -234,8 +234,10 @@ class HardwareNode(Node):
         self.mocap = MocapSystem(world.model, tracked, occluders, cameras.reshape(-1, 3),
                                  float(prm["position_noise"]), float(prm["rotation_noise"]),
                                  bool(prm["occlusion"]), int(prm["mocap_seed"]),
-                                 int(prm["min_rays_start"]), int(prm["min_rays_continue"]),
-                                 bool(prm["markers_on_top"]), bool(prm["opaque_static"]))
+                                 min_rays_start=int(prm["min_rays_start"]),
+                                 min_rays_continue=int(prm["min_rays_continue"]),
+                                 markers_on_top=bool(prm["markers_on_top"]),
+                                 opaque_static=bool(prm["opaque_static"]))
         self.rates = {k: Rate(float(prm[k])) for k in (
             "joint_state_rate", "clock_rate", "wrench_rate", "mocap_rate", "ground_truth_rate",
             "status_rate")}

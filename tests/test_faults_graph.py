@@ -62,7 +62,12 @@ def start_run(g, time_limit: float):
     """Reset the scene, plan, send the goal and wait for its first plans; (goal handle, sim
     time of the goal)."""
     w = g.watch
+    models = lambda: g.processes.log_text("mpc").count(": model with ")
+    before = models()
     w.reset_scene()
+    # The reset scene has the same id as the last: a goal the MPC accepted before the new /scene
+    # reached it (a loaded machine) is aborted when it does, "the scene changed".
+    w.local.wait_for(lambda: models() > before, 60.0, "the MPC's model of the reset scene")
     plan = w.plan()
     assert plan.success, plan.message
     t0 = w.sim_time
@@ -113,7 +118,8 @@ def assert_arm_holds(g, t0: float, seconds: float = 1.0) -> None:
 
 def timeline(g, t0: float, t1: float) -> str:
     """What the graph did between sim times t0 and t1, for a failure's message: commands as
-    they arrived (sim time, stamp, points, first point), statuses and the joints every 0.1 s."""
+    they arrived (sim time, stamp, points, first point), statuses, stage changes and the joints
+    every 0.1 s."""
     w = g.watch
     rows = []
     for t, m in list(w.trajectories):
@@ -124,12 +130,19 @@ def timeline(g, t0: float, t1: float) -> str:
     for stamp, mode, fault in w.statuses_since(t0):
         if stamp <= t1:
             rows.append((stamp, f"{stamp:8.3f} status mode {mode} fault {fault!r}"))
+    stage = None
+    for m in list(w.task):
+        stamp = _stamp(m)
+        if t0 <= stamp <= t1 and (m.stage, m.outcome) != stage:
+            stage = (m.stage, m.outcome)
+            rows.append((stamp, f"{stamp:8.3f} task stage {m.stage} outcome {m.outcome} "
+                        f"distance {m.distance_to_goal:.3f} {m.message!r}"))
     last = -math.inf
-    for stamp, q, qd, _ in w.joints_between(t0, t1):
+    for stamp, q, qd, effort in w.joints_between(t0, t1):
         if stamp - last >= 0.1:
             last = stamp
             rows.append((stamp, f"{stamp:8.3f} joints q {np.round(q, 3).tolist()} "
-                        f"|qd| {np.abs(qd).max():.3f}"))
+                        f"|qd| {np.abs(qd).max():.3f} tau {np.round(effort, 1).tolist()}"))
     rows.sort(key=lambda r: r[0])
     return "\n".join(r[1] for r in rows)
 
@@ -317,7 +330,11 @@ def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
     low, high = np.minimum(low, q_start), np.maximum(high, q_start)
     tolerance = 0.03  # rad of PD tracking error
     for stamp, q, _, _ in during:  # never beyond what the last plan (or the hold) says
-        assert np.all(q > low - tolerance) and np.all(q < high + tolerance), stamp
+        assert np.all(q > low - tolerance) and np.all(q < high + tolerance), (
+            f"at {stamp:.3f} q {np.round(q, 3).tolist()} beyond the plans' range "
+            f"{np.round(low, 3).tolist()} .. {np.round(high, 3).tolist()} (freeze "
+            f"{t_freeze:.3f}-{t_thaw:.3f} by the watcher's clock)\n"
+            + timeline(g, t_freeze - 3.0, t_thaw + 1.0))
     # The cycle that was frozen publishes a plan for a state 0.5 s old: refused as stale, and
     # the arm keeps holding until a fresh plan comes.
     after = [(t, m) for t, m in list(w.trajectories) if t > t_thaw - 0.05 and len(m.points) > 1]
@@ -443,9 +460,16 @@ def test_recorder_stopped_with_sigint_mid_run_leaves_a_complete_bag(g, tmp_path)
 @rerun_after_a_dds_deadlock
 def test_the_joint_limits_hold_throughout(g):
     """Over everything above: no joint state ever beyond the limits (holds included)."""
-    q = np.array([j[1] for j in list(g.watch.joints)])
-    effort = np.array([j[3] for j in list(g.watch.joints)])
+    joints = list(g.watch.joints)
+    q = np.array([j[1] for j in joints])
+    effort = np.array([j[3] for j in joints])
     # MuJoCo's joint limits are soft constraints: pushed against one, a joint may pass it by a
     # little (no command beyond the limits is accepted: test_faults_hardware).
-    assert np.all(q >= panda.JOINT_LOWER - 0.02) and np.all(q <= panda.JOINT_UPPER + 0.02)
+    beyond = np.any((q < panda.JOINT_LOWER - 0.02) | (q > panda.JOINT_UPPER + 0.02), axis=1)
+    if beyond.any():
+        first = int(np.argmax(beyond))
+        stamp = joints[first][0]
+        pytest.fail(f"{int(beyond.sum())} joint states beyond the limits, the first at "
+                    f"{stamp:.3f}: q {np.round(q[first], 3).tolist()}\n"
+                    + timeline(g, stamp - 3.0, stamp + 0.5))
     assert np.all(np.abs(effort) <= panda.TORQUE_LIMITS + 1e-9)

@@ -363,6 +363,48 @@ def test_nan_states_are_skipped_with_holds_and_every_other_way_a_goal_ends(
         client.wait_for_hold()
 
 
+def test_bad_states_at_a_new_goal_hold_the_arm_where_it_is_not_where_the_last_goal_left_it(
+        in_process_graph, tmp_path):
+    """The hold for bad states is at the goal's own last good position: after a reset (the
+    arm back at home) a goal whose first states are bad holds at home, where the arm is, and
+    not where the previous goal left it (that hold once sent the arm across the scene)."""
+    from packitin_msgs.srv import ResetScene
+    from packitin_sim.ros_util import call_service
+
+    graph = in_process_graph
+    hardware = start_hardware(graph, tmp_path)
+    mpc = start_mpc(graph, "/test/objects")
+    client = Client(graph, "/test/objects")
+    client.objects_mode = "good"
+    wait_ready(graph, mpc)
+    handle = client.send()
+    assert handle.accepted
+    moved = lambda: np.abs(hardware.emulator.joint_state()[0] - panda.HOME_QPOS).max() > 0.2
+    graph.wait_for(moved, 30.0, "the arm to move away from home")
+    handle.cancel_goal_async()
+    assert client.result(handle, timeout=10.0).result.outcome == TaskStatus.OUTCOME_ABORTED
+    client.wait_for_hold()
+    left_at = np.array(client.holds()[-1].points[0].positions)
+
+    reset = graph.create_node("reset_client").create_client(ResetScene, "/hardware/reset")
+    model = mpc.mpc
+    response = call_service(reset, ResetScene.Request(scene_file=str(tmp_path / "scene.yaml")))
+    assert response.success, response.message
+    graph.wait_for(lambda: np.abs(hardware.emulator.joint_state()[0]
+                                  - panda.HOME_QPOS).max() < 0.01, 10.0, "the arm at home")
+    client.objects_mode = "nan"
+    holds = len(client.holds())
+    graph.wait_for(lambda: mpc.mpc is not model, 10.0, "the MPC's model of the reset scene")
+    handle = client.send()
+    assert handle.accepted
+    graph.wait_for(lambda: len(client.holds()) > holds, 10.0, "a hold for the NaN states")
+    held = np.array(client.holds()[-1].points[0].positions)
+    np.testing.assert_allclose(held, panda.HOME_QPOS, atol=0.01)
+    assert np.abs(held - left_at).max() > 0.2
+    handle.cancel_goal_async()
+    client.result(handle, timeout=10.0)
+
+
 def test_uninformed_physics_plans_without_objects_or_their_states(in_process_graph, tmp_path):
     graph = in_process_graph
     start_hardware(graph, tmp_path)

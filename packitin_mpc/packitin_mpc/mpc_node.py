@@ -34,7 +34,8 @@ goal's pose (a warning).
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is
 outside the container. A NaN, incomplete or stale state skips the cycle (throttled warning) and
-commands a hold at the last good joint position.
+commands a hold at the goal's last good joint position (before the goal's first good cycle:
+where the arm is).
 
 Run: packitin_mpc --ros-args --params-file <share>/config/mpc.yaml
 """
@@ -171,6 +172,9 @@ class Episode:
     stage: str = PRE_PACK
     reached_fine_tune: bool = False
     held_position: np.ndarray | None = None
+    # The joints of the last cycle with good states: where bad states hold the arm. Kept per
+    # goal: the last goal's (of a scene since reset, the arm elsewhere) would send it there.
+    last_good_q: np.ndarray | None = None
     force_sum: float = 0.0
     force_count: int = 0
     cancel_requested: bool = False
@@ -335,7 +339,6 @@ class MpcNode(Node):
         self._episodes: dict[int, Episode] = {}  # id(goal request) -> episode, until executed
         self._joints, self._objects = Latest(), Latest()
         self._joint_order: tuple[tuple, list[int]] | None = None
-        self._last_good_q: np.ndarray | None = None
         self._last_hold = -math.inf  # time.monotonic() of the last hold during bad states
         self._said: set[str] = set()
         self._loggers = {}
@@ -722,9 +725,9 @@ class MpcNode(Node):
                 now = time.monotonic()
                 if now - self._last_hold > HOLD_PERIOD:
                     self._last_hold = now
-                    self._publish_hold(joints, self._last_good_q)
+                    self._publish_hold(joints, episode.last_good_q)
             return False
-        self._last_good_q = joints.q.copy()
+        episode.last_good_q = joints.q.copy()
         self._last_hold = -math.inf
         advance = float(self.params["min_state_advance"])
         if episode.placement_future is not None:
@@ -900,11 +903,10 @@ class MpcNode(Node):
             self._published.popleft()
 
     def _publish_hold(self, joints: JointSample | None, q: np.ndarray | None = None) -> None:
-        """Hold q (default: the current joint positions) with zero velocity and effort."""
+        """Hold q (default: the current joint positions) with zero velocity and effort; with
+        neither, nothing (the hardware holds by itself after its command timeout)."""
         if q is None and joints is not None and np.all(np.isfinite(joints.q)):
             q = joints.q
-        if q is None:
-            q = self._last_good_q
         if q is None:
             return
         stamp = joints.stamp if joints is not None and math.isfinite(joints.stamp) else 0.0

@@ -39,9 +39,6 @@ import recorder  # noqa: E402
 
 COMMAND_TIMEOUT = 0.25  # s, hardware.yaml's controller.command_timeout
 STATE_TIMEOUT = 0.25    # s, mpc.yaml's state_timeout
-# Sim time the hardware may run between the test's last sight of /clock and the kill reaching
-# the node, on a loaded machine.
-SLACK = 0.25
 INSERT_OR_AFTER = 2.0   # s of sim time into a run: the fault is injected at INSERT or then
 
 
@@ -335,29 +332,41 @@ def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
             f"{np.round(low, 3).tolist()} .. {np.round(high, 3).tolist()} (freeze "
             f"{t_freeze:.3f}-{t_thaw:.3f} by the watcher's clock)\n"
             + timeline(g, t_freeze - 3.0, t_thaw + 1.0))
-    # The cycle that was frozen publishes a plan for a state 0.5 s old: refused as stale, and
-    # the arm keeps holding until a fresh plan comes.
+    # The cycle that was frozen publishes a plan for a state 0.5 s old: refused as stale (an
+    # age by the watcher's lagging clock is at most the hardware's), and the arm holds.
     after = [(t, m) for t, m in list(w.trajectories) if t > t_thaw - 0.05 and len(m.points) > 1]
-    stale = [(t, m) for t, m in after if t - _stamp(m) > COMMAND_TIMEOUT + 0.05]
-    if stale:
+    if any(t - _stamp(m) > COMMAND_TIMEOUT + 0.05 for t, m in after):
         assert "trajectory rejected, keeping the last valid command: stale" in g.processes.log_text(
             "hardware")
-        t_stale = stale[0][0]
-        # The hold lasts until the first plan the hardware may have accepted: the watcher's
-        # clock is not the hardware's, so any plan not clearly stale ends the window.
-        accepted = [t for t, m in after if t - _stamp(m) <= COMMAND_TIMEOUT + 0.05]
-        following = any(t_stale - COMMAND_TIMEOUT - 0.05 < t <= t_stale for t in accepted)
-        accepted = [t for t in accepted if t > t_stale]
-        w.local.wait_for(lambda: w.sim_time > t_stale + 0.1, 30.0, "sim time")
-        until = min(accepted[0] if accepted else t_stale + 0.1, t_stale + 0.1)
-        held = np.array([j[1] for j in w.joints_between(t_stale, until)])
-        if following:  # a valid plan came just before the stale one: the arm follows that
-            print("a valid plan came just before the stale one: no hold to check")
-        elif len(held) > 1:
-            assert np.abs(held - held[0]).max() < 0.005, "the arm followed a stale plan"
-    if t_thaw - t_freeze > COMMAND_TIMEOUT + SLACK:
-        held_at = first_hold_after(g, t_freeze)
-        assert held_at < t_thaw, "no hold while the MPC was frozen"
+    # The hold, by stamps alone: the gap the freeze made in the MPC's commands, (s_a, s_b). A
+    # command is accepted only within COMMAND_TIMEOUT of its stamp and tracked for
+    # COMMAND_TIMEOUT after it came: the hardware holds by s_a + 2 COMMAND_TIMEOUT, and once
+    # it holds after s_a + COMMAND_TIMEOUT, nothing it may accept comes before s_b, whatever
+    # arrives meanwhile (the frozen cycle's plan among it).
+    w.local.wait_for(lambda: any(_stamp(m) > t_thaw + 1.5 for m in w.plans_since(t_thaw)),
+                     60.0, "plans stamped 1.5 s after the thaw")
+    commands = sorted(_stamp(m) for _, m in list(w.trajectories)
+                      if t_freeze - 1.0 <= _stamp(m) <= t_thaw + 1.5)
+    gap = int(np.argmax(np.diff(commands)))
+    s_a, s_b = commands[gap], commands[gap + 1]
+    w.local.wait_for(lambda: w.statuses and w.statuses[-1][0] > s_b, 30.0, "statuses")
+    modes = [(stamp, mode) for stamp, mode, _ in w.statuses_since(s_a) if stamp < s_b]
+    holds = [stamp for stamp, mode in modes if mode == RobotStatus.MODE_HOLDING]
+    print(f"commands' gap {s_a:.3f}-{s_b:.3f}, holding from "
+          f"{holds[0] if holds else math.nan:.3f} (freeze {t_freeze:.3f}-{t_thaw:.3f} by the "
+          "watcher's clock)")
+    if s_b - s_a > 2 * COMMAND_TIMEOUT + 0.03:  # (+ a status period and rounding)
+        assert holds, "no hold while the MPC was frozen\n" + timeline(g, s_a - 0.5, s_b + 0.5)
+    if holds:
+        hold_from = max(holds[0], s_a + COMMAND_TIMEOUT + 0.03)
+        assert all(mode == RobotStatus.MODE_HOLDING for stamp, mode in modes
+                   if stamp >= hold_from), (
+            f"not holding between {hold_from:.3f} and {s_b:.3f}: the hardware followed a command "
+            "it should have refused\n" + timeline(g, s_a - 0.5, s_b + 0.5))
+        held = np.array([j[1] for j in w.joints_between(hold_from + 0.1, s_b)])
+        if len(held) > 1:  # settled (a hold may begin in motion): still
+            assert np.abs(held - held[0]).max() < 0.01, (
+                "the arm moved while holding\n" + timeline(g, s_a - 0.5, s_b + 0.5))
     end_run(g, handle)
 
 

@@ -38,6 +38,11 @@ class MPCOptions:
     # "slide": the container's objects only translate in the model; "free": they also rotate
     # (simulated; the optimiser state keeps their positions only).
     object_joints: str = "slide"
+    # Contact dimensionality in the model: 3, no torsional friction. The objects only translate
+    # here, so it had little to resist but the carton's spin; a step in contact is 0.92x, an
+    # iteration 0.94-0.95x (bench_mpc), and the ROS-free loop packs the same (see the README).
+    # 0: the catalogue's condim 4, as the emulator has it.
+    contact_condim: int = 3
 
 
 @dataclass
@@ -91,7 +96,8 @@ class PackingMPC:
         self.world = World(scene, nominal_options(options.timestep,
                                                   not options.uninformed_physics,
                                                   task_sensors=True,
-                                                  object_joints=options.object_joints))
+                                                  object_joints=options.object_joints,
+                                                  contact_condim=options.contact_condim))
         self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
                               options.derivative_interval, options.threads)
         self.task: PackingTask | None = None

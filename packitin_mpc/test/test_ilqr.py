@@ -296,7 +296,10 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
     scene = upright_scene([(catalogue.get("tomato_can"), (0.52, -0.03)),
                            (catalogue.get("soup_can"), (0.45, 0.12))])
     # Interval 10: knots at every 10th step, three or more of them in contact on this press.
-    optimizer = pressing_on_the_can(scene, MPCOptions(threads=1, derivative_interval=10),
+    # The catalogue's condim 4: with the MPC's condim 3 the press goes otherwise (both cans
+    # touched).
+    optimizer = pressing_on_the_can(scene, MPCOptions(threads=1, derivative_interval=10,
+                                                      contact_condim=0),
                                     knots_in_contact=3).optimizer
     optimizer._nominal_and_derivatives()
     in_contact = compared = 0

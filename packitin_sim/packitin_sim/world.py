@@ -62,15 +62,19 @@ class WorldOptions:
     # world-aligned slide joints; their orientation is a geom property, set from measurements)
     # — the MPC's model: rotations of resting objects are what makes finite differences explode.
     object_joints: str = "free"
+    # 0: each contact's dimensionality as the catalogue sets it (condim 4: sliding and torsional
+    # friction); 1-6: every geom's capped at this (3: no torsional friction).
+    contact_condim: int = 0
 
 
 def nominal_options(timestep: float = 0.006, include_objects: bool = True,
-                    task_sensors: bool = False, object_joints: str = "free") -> WorldOptions:
+                    task_sensors: bool = False, object_joints: str = "free",
+                    contact_condim: int = 0) -> WorldOptions:
     """The model the planner and the MPC optimise over: rigid pump, no friction in the joints
     (the robot compensates it), no mismatch: the nominal values of the catalogue."""
     return WorldOptions(timestep=timestep, held_mode="rigid", include_objects=include_objects,
                         joint_friction=0.0, task_sensors=task_sensors,
-                        object_joints=object_joints)
+                        object_joints=object_joints, contact_condim=contact_condim)
 
 
 def apply_mismatch(scene: Scene, mismatch: Mismatch) -> Scene:
@@ -96,6 +100,9 @@ class World:
         self.nominal_scene = scene
         self.scene = apply_mismatch(scene, options.mismatch) if options.mismatch else scene
         self.spec = _build_spec(self.scene, options)
+        if options.contact_condim:
+            for geom in self.spec.geoms:
+                geom.condim = min(geom.condim, options.contact_condim)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
 
@@ -255,6 +262,9 @@ def held_pose_under_tip(model: mujoco.MjModel, data: mujoco.MjData,
 def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
     if options.object_joints not in ("free", "slide"):
         raise ValueError(f"object_joints must be free or slide, got {options.object_joints!r}")
+    if options.contact_condim not in (0, 1, 3, 4, 6):
+        raise ValueError(f"contact_condim must be 0 (the catalogue's), 1, 3, 4 or 6, got "
+                         f"{options.contact_condim!r}")
     spec = build_scene_spec(scene, include_objects=options.include_objects
                             and options.object_joints == "free", timestep=options.timestep)
     if options.include_objects and options.object_joints == "slide":

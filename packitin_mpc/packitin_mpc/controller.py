@@ -40,8 +40,8 @@ class MPCOptions:
     object_joints: str = "slide"
     # Contact dimensionality in the model: 3, no torsional friction. The objects only translate
     # here, so it had little to resist but the carton's spin; a step in contact is 0.92x, an
-    # iteration 0.94-0.95x (bench_mpc), and the ROS-free loop packs the same (see the README).
-    # 0: the catalogue's condim 4, as the emulator has it.
+    # iteration 0.94-0.99x (bench_mpc, two sittings), and the ROS-free loop packs as many (see
+    # the README). 0: the catalogue's condim 4, as the emulator has it.
     contact_condim: int = 3
 
 

@@ -100,9 +100,7 @@ class World:
         self.nominal_scene = scene
         self.scene = apply_mismatch(scene, options.mismatch) if options.mismatch else scene
         self.spec = _build_spec(self.scene, options)
-        if options.contact_condim:
-            for geom in self.spec.geoms:
-                geom.condim = min(geom.condim, options.contact_condim)
+        _cap_condim(self.spec, options.contact_condim)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
 
@@ -259,12 +257,19 @@ def held_pose_under_tip(model: mujoco.MjModel, data: mujoco.MjData,
     return centre, quat
 
 
+def _cap_condim(spec: mujoco.MjSpec, condim: int) -> None:
+    """Every geom's contact dimensionality at most condim (0: as built); after all geoms."""
+    if condim not in (0, 1, 3, 4, 6):
+        raise ValueError(f"contact_condim must be 0 (the catalogue's), 1, 3, 4 or 6, got "
+                         f"{condim!r}")
+    if condim:
+        for geom in spec.geoms:
+            geom.condim = min(geom.condim, condim)
+
+
 def _build_spec(scene: Scene, options: WorldOptions) -> mujoco.MjSpec:
     if options.object_joints not in ("free", "slide"):
         raise ValueError(f"object_joints must be free or slide, got {options.object_joints!r}")
-    if options.contact_condim not in (0, 1, 3, 4, 6):
-        raise ValueError(f"contact_condim must be 0 (the catalogue's), 1, 3, 4 or 6, got "
-                         f"{options.contact_condim!r}")
     spec = build_scene_spec(scene, include_objects=options.include_objects
                             and options.object_joints == "free", timestep=options.timestep)
     if options.include_objects and options.object_joints == "slide":

@@ -63,7 +63,7 @@ class WorldOptions:
     # — the MPC's model: rotations of resting objects are what makes finite differences explode.
     object_joints: str = "free"
     # 0: each contact's dimensionality as the catalogue sets it (condim 4: sliding and torsional
-    # friction); 1-6: every geom's capped at this (3: no torsional friction).
+    # friction); 1, 3, 4 or 6: every geom's capped at this (3: no torsional friction).
     contact_condim: int = 0
 
 

@@ -1,5 +1,6 @@
 """The MPC node over real DDS, against the MuJoCo hardware node in the same process: a
-free-space goal to FINE-TUNE, status and diagnostics, and bad input (no state, a goal outside
+free-space goal to FINE-TUNE, a tin pushed aside on the way to the base, status and
+diagnostics, and bad input (no state, a goal outside
 the container, NaN object states, cancel, preemption, timeout, detachment, force stop),
 the Uninformed Physics baseline and the console script with its YAML."""
 
@@ -45,7 +46,7 @@ from packitin_sim.ros_util import (
     set_pose,
     set_stamp,
 )
-from packitin_sim.scene import upright_scene
+from packitin_sim.scene import PlacedObject, upright_scene
 
 # One tuna can in the crate's far corner; the carton goes to the opposite side: free space.
 SCENE = upright_scene([(load_catalogue().get("tuna_can"), (0.62, 0.08))], scene_id="one_can")
@@ -110,11 +111,12 @@ class Client:
     def holds(self) -> list[JointTrajectory]:
         return [t for t in self.trajectories if len(t.points) == 1]
 
-    def send(self, position=PACK, time_limit: float = 0.0, scene_id: str = ""):
+    def send(self, position=PACK, time_limit: float = 0.0, scene_id: str = "",
+             collision_objects: tuple[str, ...] = ()):
         """Send a goal; returns its goal handle (accepted or not)."""
         assert self.action.wait_for_server(timeout_sec=20.0), "no /pack_object server"
         goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit),
-                               scene_id=scene_id)
+                               scene_id=scene_id, collision_objects=list(collision_objects))
         goal.pack_pose.header.frame_id = "world"
         p = goal.pack_pose.pose.position
         p.x, p.y, p.z = (float(v) for v in position)
@@ -137,11 +139,11 @@ class Client:
         return bool(self.statuses) and text in self.statuses[-1].message
 
 
-def start_hardware(graph, tmp_path, **parameters):
+def start_hardware(graph, tmp_path, scene=SCENE, **parameters):
     """The emulated robot, by default in real time (free-space reaching succeeded in tries at
     8 Hz replanning as well as at the usual 15-25 Hz, so machine load does not decide the
     test)."""
-    path = SCENE.save(tmp_path / "scene.yaml")
+    path = scene.save(tmp_path / "scene.yaml")
     parameters = {"mode": "realtime", "speed_factor": 1.0, **parameters}
     return graph.add(HardwareNode(context=graph.context, parameter_overrides=[
         Parameter("scene_file", value=str(path)), Parameter("held_mode", value="rigid"),
@@ -238,6 +240,66 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
     count = len(client.trajectories)
     time.sleep(0.3)
     assert len(client.trajectories) == count
+
+
+def tin_across_the_spot():
+    """A soup tin lying along x under the edge of the spot PUSH_PACK, which is 4 mm from
+    the +y wall (1.3 cm of the carton's 90 mm side over the tin): with no room to dodge, the
+    carton must roll the tin away to reach the floor."""
+    tin = load_catalogue().get("soup_can")
+    scene = upright_scene([(tin, (0.55, 0.021))], scene_id="tin_across_the_spot")
+    floor = scene.container.pos[2]
+    half = math.sqrt(0.5)  # a quarter turn about y: the tin's axis along x
+    scene.placed_objects[0] = PlacedObject(tin.name, (0.55, 0.021, floor + tin.radius),
+                                           (half, 0.0, half, 0.0))
+    return scene
+
+
+PUSH_PACK = (0.55, 0.086, 0.01 + 0.105 / 2)
+
+
+def test_in_lockstep_the_carton_rolls_a_tin_aside_and_reaches_the_base_within_20_s(
+        in_process_graph, tmp_path):
+    """The end-to-end push: the hardware node and the MPC node over DDS, with the
+    benchmark's timing (one plan per 40 ms of sim time, acting 40 ms after its state). The
+    tin in G lies where the carton goes down; the MPC pushes it out of the way and gets the
+    carton to the container base (FINE-TUNE) within the paper's 20 s. In the ROS-free loop
+    with plans every 35-45 ms, acting late or at once, the carton reached the base after
+    3.0-3.6 s and the tin rolled 2.7-3.6 cm aside every time."""
+    graph = in_process_graph
+    scene = tin_across_the_spot()
+    start_hardware(graph, tmp_path, scene=scene, mode="lockstep", lockstep_lead=0.04,
+                   **{"controller.command_delay": 0.04})
+    mpc = start_mpc(graph, min_state_advance=0.0375)
+    client = Client(graph)
+    tin = []  # (stamp, position) of the tin, from the simulator's ground truth
+    client.node.create_subscription(
+        ObjectStateArray, "/ground_truth/objects",
+        lambda m: tin.extend((from_time(m.header.stamp), np.array(
+            [o.pose.position.x, o.pose.position.y, o.pose.position.z]))
+            for o in m.objects if o.name == "soup_can"), 10)
+    wait_ready(graph, mpc)
+    graph.wait_for(lambda: bool(tin), 10.0, "the tin's ground truth")
+    before = tin[-1][1]
+
+    handle = client.send(PUSH_PACK, scene_id=scene.scene_id, collision_objects=("soup_can",))
+    assert handle.accepted
+    response = client.result(handle, timeout=300.0)
+    result = response.result
+    assert result.outcome == TaskStatus.OUTCOME_SUCCESS, result.message
+    assert "(FINE-TUNE)" in result.message
+    assert 0.0 < result.execution_time < 20.0, result.execution_time
+    assert result.final_distance < 0.06, result.final_distance
+    ended = from_time(client.statuses[-1].header.stamp)
+    graph.wait_for(lambda: tin[-1][0] >= ended, 10.0, "the tin's pose at the end")
+    after = tin[-1][1]
+    moved = after - before
+    # Away from the spot, along the floor: pushed, not lifted over or pressed through.
+    assert moved[1] < -0.01, moved
+    assert abs(moved[2]) < 0.005, moved
+    assert result.mean_ee_force > 0.0
+    print(f"FINE-TUNE after {result.execution_time:.2f} s, distance "
+          f"{result.final_distance:.3f} m, the tin moved {np.round(moved * 100, 1).tolist()} cm")
 
 
 def test_in_lockstep_with_min_state_advance_one_plan_per_lead_from_the_waiting_state(

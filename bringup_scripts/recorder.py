@@ -509,6 +509,24 @@ class RecorderNode:
         return on_message
 
 
+def init_rclpy_stopping_on_signals() -> None:
+    """rclpy.init, with SIGINT and SIGTERM shutting rclpy down (spin returns, the bag is
+    closed) instead of raising in whatever the main thread runs.
+
+    rclpy's own SIGINT handler chains to Python's, whose KeyboardInterrupt can land between
+    rosbags writing a message and counting it: the bag then holds one message more than its
+    metadata.yaml says, and bag_is_complete() rightly rejects it.
+    """
+    import signal
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, lambda *_: rclpy.try_shutdown())
+
+
 def parse_custom(items: list[str]) -> dict[str, str]:
     custom = {}
     for item in items or []:
@@ -533,8 +551,6 @@ def main(argv: list[str] | None = None) -> int:
     import ros_isolation
 
     ros_isolation.join_graph_locally()  # DDS stays on this machine, in the graph's domain
-    import signal
-
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
@@ -542,9 +558,7 @@ def main(argv: list[str] | None = None) -> int:
 
     custom = {"code_version": code_version(), **parse_custom(args.custom)}
     bag = BagRecorder(args.out, custom_data=custom)
-    rclpy.init()
-    # SIGTERM like SIGINT: shut rclpy down so spin returns and the bag gets closed.
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    init_rclpy_stopping_on_signals()
     node = rclpy.create_node("packitin_recorder")
     executor = SingleThreadedExecutor()
     executor.add_node(node)

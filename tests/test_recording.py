@@ -146,6 +146,53 @@ def test_recorder_stopped_with_sigint_writes_a_complete_bag(process_graph, tmp_p
     assert info["custom_data"]["scene"] == "scene_under_test" and info["duration_s"] > 1.0
 
 
+# A SIGINT that comes while rosbags writes a message, after the bytes and before its count:
+# the moment a Ctrl-C once hit in CI (the bag then held one message more than its
+# metadata.yaml said). INIT is how the recorder's main() sets rclpy up.
+SIGINT_MID_WRITE = """
+import os, signal, sys
+sys.path.insert(0, {scripts!r})
+import rclpy
+import recorder
+{init}
+bag = recorder.BagRecorder({bag!r})
+bag.add_topic("/chatter", "std_msgs/msg/String")
+storage = bag.writer.storage
+write = storage.write
+def write_then_interrupt(*args):
+    write(*args)
+    os.kill(os.getpid(), signal.SIGINT)  # Python runs the handler before write returns
+storage.write = write_then_interrupt
+try:
+    bag.write("/chatter", 1, bytes(12))
+finally:
+    storage.write = write
+    print("rclpy", "up" if rclpy.ok() else "shut down", flush=True)
+    bag.close()
+"""
+
+
+@pytest.mark.parametrize("init", ["recorder.init_rclpy_stopping_on_signals()", "rclpy.init()"])
+def test_a_sigint_in_the_middle_of_a_write_leaves_the_bag_complete(tmp_path, init):
+    """The recorder's SIGINT shuts rclpy down instead of raising where the main thread is;
+    rclpy's default handler (the control case) raises there and tears the bag's counts."""
+    import ros_isolation
+
+    bag = tmp_path / "bag"
+    script = SIGINT_MID_WRITE.format(scripts=str(SCRIPTS), init=init, bag=str(bag))
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=60, env=ros_isolation.isolated_ros_env())
+    if init == "rclpy.init()":
+        assert "KeyboardInterrupt" in result.stderr, result.stdout + result.stderr
+        assert not recorder.bag_is_complete(bag)
+        return
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "rclpy shut down" in result.stdout
+    assert recorder.bag_is_complete(bag)
+    with Reader(bag) as reader:
+        assert reader.message_count == 1
+
+
 def test_recorder_killed_leaves_a_readable_bag(process_graph, tmp_path):
     bag = tmp_path / "killed_bag"
     _record(process_graph, bag, 2.0, "--flush-period", "0.3")

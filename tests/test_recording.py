@@ -148,9 +148,13 @@ def test_recorder_stopped_with_sigint_writes_a_complete_bag(process_graph, tmp_p
 
 # A SIGINT that comes while rosbags writes a message, after the bytes and before its count:
 # the moment a Ctrl-C once hit in CI (the bag then held one message more than its
-# metadata.yaml said). INIT is how the recorder's main() sets rclpy up.
+# metadata.yaml said). INIT is how the recorder's main() sets rclpy up. The script starts
+# with Python's own SIGINT handler, as in a foreground process (started in the background by
+# a shell, as CI may be, Python would inherit SIGINT ignored and the control case would see
+# nothing).
 SIGINT_MID_WRITE = """
 import os, signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.path.insert(0, {scripts!r})
 import rclpy
 import recorder

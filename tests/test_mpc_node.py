@@ -1,8 +1,8 @@
 """The MPC node over real DDS, against the MuJoCo hardware node in the same process: a
 free-space goal to FINE-TUNE, a tin pushed aside on the way to the base, status and
-diagnostics, and bad input (no state, a goal outside
-the container, NaN object states, cancel, preemption, timeout, detachment, force stop),
-the Uninformed Physics baseline and the console script with its YAML."""
+diagnostics, and bad input (no state, a goal outside the container, NaN object states,
+cancel, preemption, timeout, detachment, force stop), the Uninformed Physics baseline and
+the console script with its YAML."""
 
 from __future__ import annotations
 
@@ -265,7 +265,8 @@ def test_in_lockstep_the_carton_rolls_a_tin_aside_and_reaches_the_base_within_20
     tin in G lies where the carton goes down; the MPC pushes it out of the way and gets the
     carton to the container base (FINE-TUNE) within the paper's 20 s. In the ROS-free loop
     with plans every 35-45 ms, acting late or at once, the carton reached the base after
-    3.0-3.6 s and the tin rolled 2.7-3.6 cm aside every time."""
+    3.9-4.9 s and the tin rolled 2.4-6.7 cm aside every time; through the graph 3.4-4.3 s
+    and 2.7-5.9 cm in 12 runs."""
     graph = in_process_graph
     scene = tin_across_the_spot()
     start_hardware(graph, tmp_path, scene=scene, mode="lockstep", lockstep_lead=0.04,

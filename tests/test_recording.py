@@ -176,25 +176,33 @@ finally:
 """
 
 
-@pytest.mark.parametrize("init", ["recorder.init_rclpy_stopping_on_signals()", "rclpy.init()"])
-def test_a_sigint_in_the_middle_of_a_write_leaves_the_bag_complete(tmp_path, init):
-    """The recorder's SIGINT shuts rclpy down instead of raising where the main thread is;
-    rclpy's default handler (the control case) raises there and tears the bag's counts."""
+def _write_interrupted_by_sigint(tmp_path, init: str):
+    """Run SIGINT_MID_WRITE with rclpy set up by `init`: (the finished process, the bag)."""
     import ros_isolation
 
     bag = tmp_path / "bag"
     script = SIGINT_MID_WRITE.format(scripts=str(SCRIPTS), init=init, bag=str(bag))
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                             timeout=60, env=ros_isolation.isolated_ros_env())
-    if init == "rclpy.init()":
-        assert "KeyboardInterrupt" in result.stderr, result.stdout + result.stderr
-        assert not recorder.bag_is_complete(bag)
-        return
+    return result, bag
+
+
+def test_a_sigint_in_the_middle_of_a_write_leaves_the_bag_complete(tmp_path):
+    """The recorder's SIGINT shuts rclpy down instead of raising where the main thread is."""
+    result, bag = _write_interrupted_by_sigint(tmp_path,
+                                               "recorder.init_rclpy_stopping_on_signals()")
     assert result.returncode == 0, result.stdout + result.stderr
     assert "rclpy shut down" in result.stdout
     assert recorder.bag_is_complete(bag)
     with Reader(bag) as reader:
         assert reader.message_count == 1
+
+
+def test_with_rclpys_default_handler_the_same_sigint_tears_the_bags_counts(tmp_path):
+    """The control case: rclpy's default handler raises mid-write, as it once did in CI."""
+    result, bag = _write_interrupted_by_sigint(tmp_path, "rclpy.init()")
+    assert "KeyboardInterrupt" in result.stderr, result.stdout + result.stderr
+    assert not recorder.bag_is_complete(bag)
 
 
 def test_recorder_killed_leaves_a_readable_bag(process_graph, tmp_path):

@@ -73,8 +73,6 @@ from packitin_sim import panda
 from packitin_sim.catalogue import ObjectSpec, add_object
 from packitin_sim.scene import PlacedObject, Scene, build_scene_spec
 
-from .footprint import snug_spots
-
 STRATEGY_PHYSICS_INFORMED = "physics_informed"
 STRATEGY_RANDOM = "random"  # the paper's Uninformed Pose baseline
 STRATEGIES = (STRATEGY_PHYSICS_INFORMED, STRATEGY_RANDOM)
@@ -131,18 +129,6 @@ class PlannerSettings:
     # floor (the disc crossed a wall, by up to 4.6 mm, at 11 of the poses planned for 16
     # generated scenes). 0 = ignore the tool.
     tool_radius: float = panda.PUMP_HOUSING_RADIUS + 0.004
-    # Beyond the paper: J also costs how deep the object to pack, at the pose a sample would
-    # answer (its settled x, y and yaw, upright on the floor), overlaps each placed object where
-    # it is now (the penetration depth of their contact, the padding included), beyond
-    # overlap_allowance, at overlap_weight per metre. The settle resolves an overlap by pushing
-    # the neighbours sideways and moves the answer into the room it made, but a carton that
-    # comes down from above lands on what it overlaps by more than a few millimetres. 0 = off.
-    overlap_weight: float = 0.0
-    overlap_allowance: float = 0.007
-    # Beyond the paper: this many of the first round's uniform samples are replaced by the
-    # floor poses whose footprint overlaps the objects' shadows least (footprint.snug_spots):
-    # snug free spots that uniform samples rarely hit. 0 = off.
-    snug_candidates: int = 0
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.
@@ -152,9 +138,9 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         problems = []
         for name in ("num_samples", "settle_steps", "max_samples", "max_settle_steps",
-                     "presettle_steps", "snug_candidates"):
+                     "presettle_steps"):
             value = getattr(self, name)
-            low = 0 if name in ("presettle_steps", "snug_candidates") else 1
+            low = 0 if name == "presettle_steps" else 1
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 problems.append(f"{name} must be an integer >= {low}, got {value!r}")
         if len(self.weights) != 3 or not all(
@@ -166,8 +152,7 @@ class PlannerSettings:
         if isinstance(self.refine_elites, bool) or not isinstance(
                 self.refine_elites, (int, np.integer)) or self.refine_elites < 1:
             problems.append(f"refine_elites must be an integer >= 1, got {self.refine_elites!r}")
-        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding", "tool_radius",
-                     "overlap_weight", "overlap_allowance"):
+        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding", "tool_radius"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 problems.append(f"{name} must be finite and >= 0, got {value!r}")
@@ -190,7 +175,6 @@ class Evaluation:
     costs: np.ndarray  # (S,) J
     displacement_costs: np.ndarray  # (S,) the sum of weighted displacement norms
     lasting_penetrations: np.ndarray  # (S,) K, pairs of bodies
-    overlap_costs: np.ndarray  # (S,) the overlap term (0 when overlap_weight is 0)
     settled_positions: np.ndarray  # (S, n_bodies, 3): placed objects in order, then the new one
     settled_quats: np.ndarray  # (S, n_bodies, 4)
 
@@ -324,8 +308,6 @@ class PlacementPlanner:
                 objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
                 reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b,
                 intprm=[data_found_dist, reduce_mindist, 1])
-        self._object_pairs = [i for i, pair in enumerate(self._sensor_pairs)
-                              if pair[1] == self.object_name]
         model = spec.compile()
         # Sparse constraint Jacobians: each contact touches at most two free bodies (12 of the
         # dofs), and MuJoCo's automatic choice (dense below 60 dofs) was 1.5x slower here, with
@@ -465,33 +447,14 @@ class PlacementPlanner:
         penetrating = (pairs[:, :, 0] > 0) & (
             pairs[:, :, 1] < -self.settings.penetration_threshold)
         lasting = penetrating.sum(axis=1)
-        overlap = np.zeros(count)
-        if self.settings.overlap_weight > 0.0:  # after K: it reuses the probe's buffers
-            answer_positions, answer_quats = self._answers(settled_positions[:, -1],
-                                                           settled_quats[:, -1])
-            overlap = self.settings.overlap_weight * self._excess_overlaps(
-                self.teleported(start, answer_positions, answer_quats, out=initial),
-                warmstart, probe_states, probe_sensors)
-        costs = displacement + self.settings.beta * lasting + overlap
+        costs = displacement + self.settings.beta * lasting
         # A sample whose physics diverged (NaN, or MuJoCo's reset after a bad acceleration) must
         # never be chosen; argmin would pick a NaN.
         costs[~np.isfinite(costs)] = np.inf
         return Evaluation(costs=costs,
                           displacement_costs=displacement, lasting_penetrations=lasting,
-                          overlap_costs=overlap,
                           settled_positions=settled_positions.copy(),
                           settled_quats=settled_quats.copy())
-
-    def _excess_overlaps(self, initial, warmstart, probe_states, probe_sensors) -> np.ndarray:
-        """(S,) the sum over placed objects of how deep the object to pack penetrates each in
-        the given states (the objects where they are, the object to pack at the pose each
-        sample would answer), beyond overlap_allowance (m): a probe's row 0 at those states."""
-        self._rollout.rollout(self._probe_model, self._thread_data, initial, nstep=1,
-                              initial_warmstart=warmstart, state=probe_states,
-                              sensordata=probe_sensors, chunk_size=ROLLOUT_CHUNK_SIZE)
-        pairs = probe_sensors[:, 0].reshape(len(initial), -1, 2)[:, self._object_pairs]
-        depth = np.where(pairs[:, :, 0] > 0, -pairs[:, :, 1], 0.0)
-        return np.maximum(depth - self.settings.overlap_allowance, 0.0).sum(axis=1)
 
     def collisions_at(self, object_poses: Mapping[str, Pose] | None, pos: Sequence[float],
                       quat: Sequence[float]) -> list[str]:
@@ -557,8 +520,6 @@ class PlacementPlanner:
         refined = 0 if strategy == STRATEGY_RANDOM else int(
             round(samples * self.settings.refine_fraction))
         positions, quats, yaws = self.sample_poses(samples - refined, rng)
-        if strategy != STRATEGY_RANDOM and self.settings.snug_candidates:
-            self._replace_with_snug_spots(start_state, positions, quats, yaws)
         evaluation = self._evaluate(start_state, positions, quats, steps)
         if refined and np.isfinite(evaluation.costs).any():
             evaluation, positions, quats, yaws = self._refine(
@@ -591,19 +552,6 @@ class PlacementPlanner:
             initial_poses=self.poses_in(start_state), settled_poses=settled_poses,
             num_samples=samples, settle_steps=steps, seed=int(seed),
             planning_time=time.perf_counter() - start, notes=notes)
-
-    def _replace_with_snug_spots(self, start_state: np.ndarray, positions: np.ndarray,
-                                 quats: np.ndarray, yaws: np.ndarray) -> None:
-        """Overwrite the last samples (in place) with the snug spots of the start state."""
-        placed = [PlacedObject(name, tuple(map(float, pos)), tuple(map(float, quat)))
-                  for name, (pos, quat) in self.poses_in(start_state).items()]
-        scene = dataclasses.replace(self.scene, placed_objects=placed)
-        count = min(self.settings.snug_candidates, len(yaws))
-        xy, spot_yaws, _ = snug_spots(scene, self._room, count)
-        if len(spot_yaws):
-            spots = self._poses_at(xy, spot_yaws)
-            for array, values in zip((positions, quats, yaws), spots, strict=True):
-                array[len(yaws) - len(spot_yaws):] = values
 
     def _refine(self, start_state: np.ndarray, first: Evaluation, positions: np.ndarray,
                 quats: np.ndarray, yaws: np.ndarray, count: int, steps: int,
@@ -646,16 +594,15 @@ class PlacementPlanner:
         """The pose at (x, y) of pos, upright with the yaw of quat, centre at the sampled height,
         moved back into the samples' room: settling can push the object closer to a wall
         than the tool can follow it (seen: 8 mm inside tool_radius)."""
-        positions, quats = self._answers(pos[None], quat[None])
-        return positions[0], quats[0]
-
-    def _answers(self, positions: np.ndarray, quats: np.ndarray):
-        """_upright_on_floor of each of the poses (n, 3), (n, 4)."""
-        local = self.container.world_to_container(positions)[:, :2]
-        yaws = np.array([self._container_yaw(q) for q in quats])
-        room = np.column_stack(self._room(yaws))
-        answers, answer_quats, _ = self._poses_at(np.clip(local, -room, room), yaws)
-        return answers, answer_quats
+        container = self.container
+        local = container.world_to_container(pos)
+        yaw = self._container_yaw(quat)
+        room_x, room_y = self._room(np.array([yaw]))
+        local[0] = np.clip(local[0], -room_x[0], room_x[0])
+        local[1] = np.clip(local[1], -room_y[0], room_y[0])
+        local[2] = 0.5 * self.object_spec.height
+        return (container.container_to_world(local),
+                _compose_yaw(np.asarray(container.quat, dtype=float), np.array([yaw]))[0])
 
     @staticmethod
     def _count(name: str, requested, default: int, cap: int, notes: list[str]) -> int:

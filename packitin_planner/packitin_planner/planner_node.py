@@ -59,7 +59,7 @@ DEFAULT_FRAME = "world"
 # Parameters that change the planner's costs or sample counts: settable while running.
 _COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
                     "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw",
-                    "tool_radius", "overlap_weight", "overlap_allowance", "snug_candidates")
+                    "tool_radius")
 
 
 class PlannerNode(Node):
@@ -103,15 +103,6 @@ class PlannerNode(Node):
             tool_radius=p("tool_radius", defaults.tool_radius, "m: where the pump housing goes "
                           "below the walls' top, its disc of this radius must fit inside them "
                           "too (0 = ignore the tool, the paper's planner)", low=0.0, high=0.2),
-            overlap_weight=p("overlap_weight", defaults.overlap_weight, "per m: J's cost of "
-                             "how deep the object to pack overlaps each placed object at the "
-                             "sampled pose, beyond overlap_allowance (0 = the paper's J)",
-                             low=0.0, high=1e6),
-            overlap_allowance=p("overlap_allowance", defaults.overlap_allowance, "m of overlap "
-                                "(padding included) that costs nothing", low=0.0, high=0.1),
-            snug_candidates=p("snug_candidates", defaults.snug_candidates, "uniform samples "
-                              "replaced by the floor poses whose footprint overlaps the "
-                              "objects least (0 = the paper's sampling)", low=0, high=1000),
             threads=p("threads", defaults.threads, "rollout threads (pinned: results are "
                       "reproducible for a given count); 0 = the service thread", read_only=True,
                       low=0, high=256),
@@ -179,10 +170,7 @@ class PlannerNode(Node):
             refine_spread_xy=float(values["refine_spread_xy"]),
             refine_spread_yaw=float(values["refine_spread_yaw"]),
             object_padding=float(values["object_padding"]),
-            tool_radius=float(values["tool_radius"]),
-            overlap_weight=float(values["overlap_weight"]),
-            overlap_allowance=float(values["overlap_allowance"]),
-            snug_candidates=int(values["snug_candidates"]))
+            tool_radius=float(values["tool_radius"]))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         values = dict(self.params)

@@ -8,7 +8,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from packitin_planner.footprint import snug_spots
 from packitin_planner.placement import (
     STRATEGY_RANDOM,
     PlacementPlanner,
@@ -338,74 +337,3 @@ def test_the_pump_housing_stays_inside_the_walls_too(full_planner):
     with PlacementPlanner(full_planner.scene, PlannerSettings(tool_radius=0.0)) as plain:
         free, _, _ = plain.sample_poses(2000, np.random.default_rng(0))
     assert room(free).min() < CATALOGUE.object_to_pack.half_extents[0] + 0.002
-
-
-def test_snug_spots_come_least_overlapping_first_spaced_and_within_the_room():
-    gap = hand_built_scene(AROUND_THE_WALLS, "one_free_gap")
-    full = hand_built_scene([*AROUND_THE_WALLS, CAN_IN_THE_GAP], "no_free_gap")
-    with PlacementPlanner(gap) as planner:
-        xy, yaws, overlap = snug_spots(gap, planner._room, 8)
-        room_x, room_y = planner._room(yaws)
-    assert len(xy) == 8 and np.all(np.diff(overlap) >= 0.0)
-    assert np.all(np.abs(xy[:, 0]) <= room_x + 1e-12) and np.all(np.abs(xy[:, 1]) <= room_y + 1e-12)
-    gaps = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) + np.eye(8)
-    assert gaps.min() >= 0.01
-    # the free region has room at many poses: the best spot is the roomiest, inside it
-    (x_low, x_high), (y_low, y_high) = FREE_REGION
-    assert overlap[0] < -0.01
-    assert x_low < xy[0, 0] < x_high and y_low < xy[0, 1] < y_high
-    # with the can in it nothing is free (certified in test_placement), so every spot overlaps
-    with PlacementPlanner(full) as planner:
-        _, _, overlap = snug_spots(full, planner._room, 4)
-    assert overlap.min() > 0.0
-
-
-def test_snug_candidates_find_a_gap_that_few_uniform_samples_miss(gap_planner):
-    """Ten uniform samples and the eight snug spots: the spots are the last eight samples, the
-    answer is in the free region and pushes nothing."""
-    settings = PlannerSettings(snug_candidates=8, refine_fraction=0.0)
-    with PlacementPlanner(gap_planner.scene, settings) as planner:
-        result = planner.plan(seed=0, num_samples=18)
-        xy, yaws, _ = snug_spots(planner.scene, planner._room, 8)
-    np.testing.assert_allclose(container_frame(result.candidate_positions[10:])[:, :2], xy,
-                               atol=1e-12)
-    np.testing.assert_allclose(result.candidate_yaws[10:], yaws)
-    assert result.best_index >= 10
-    assert result.collision_objects == [] and result.cost < 1e-3
-    x, y, _ = container_frame(result.pack_pos)
-    (x_low, x_high), (y_low, y_high) = FREE_REGION
-    assert x_low < x < x_high and y_low < y < y_high
-
-
-def test_the_overlap_term_costs_how_deep_the_answer_overlaps_the_objects_as_they_are():
-    """A pose 1.5 cm into the side of a tuna tin alone in the crate: the settle pushes the tin
-    and the carton apart, and J rises by overlap_weight x how deep the answer (the carton's
-    settled pose) reaches into the tin where it stands, padding included, beyond the
-    allowance. A free pose costs nothing more, and the rest of J is the paper's."""
-    scene = hand_built_scene([("tuna_can", (0.0, 0.0))], "one_tin")
-    half_x = CATALOGUE.object_to_pack.half_extents[0]
-    height = CATALOGUE.object_to_pack.height
-    tin_radius = CATALOGUE.get("tuna_can").radius
-    into_tin = CONTAINER.container_to_world(np.array([-tin_radius - half_x + 0.015, 0.0,
-                                                      0.5 * height]))
-    free = CONTAINER.container_to_world(np.array([-0.07, 0.08, 0.5 * height]))
-    quats = np.tile(np.asarray(CONTAINER.quat, float), (2, 1))
-    positions = np.array([into_tin, free])
-    weight, allowance = 100.0, 0.007
-    with PlacementPlanner(scene) as plain_planner:
-        plain = plain_planner.evaluate(None, positions, quats)
-        padding = plain_planner.settings.object_padding
-    settings = PlannerSettings(overlap_weight=weight, overlap_allowance=allowance)
-    with PlacementPlanner(scene, settings) as planner:
-        weighted = planner.evaluate(None, positions, quats)
-        answer, _ = planner._upright_on_floor(weighted.settled_positions[0, -1],
-                                              weighted.settled_quats[0, -1])
-        tin_x = container_frame(planner.poses_in(planner.start_state(None))["tuna_can"][0])[0]
-    answer_local = container_frame(answer)
-    assert abs(answer_local[1]) < 1e-3  # pushed straight back: the depth is along x
-    depth = answer_local[0] + half_x + padding - (tin_x - tin_radius)
-    assert depth > allowance + 0.002
-    assert weighted.overlap_costs[0] == pytest.approx(weight * (depth - allowance),
-                                                      abs=weight * 5e-4)
-    assert weighted.overlap_costs[1] == 0.0 and np.all(plain.overlap_costs == 0.0)
-    np.testing.assert_allclose(weighted.costs - weighted.overlap_costs, plain.costs, atol=1e-9)

@@ -167,10 +167,14 @@ def test_mpc_killed_mid_insert_the_robot_holds_and_a_restarted_mpc_runs_to_an_ou
     # The hardware holds within its command timeout of the last plan's arrival (itself within
     # the command timeout of the plan's stamp, or it was refused as stale), and keeps holding.
     # Compared by the messages' stamps: the watcher's clock can lag the graph's on a loaded
-    # machine.
+    # machine. On a busy host the MPC's last plans can come too late (refused as stale), and
+    # then the hardware was holding before the kill: its first HOLDING after the kill is the
+    # next status (50 Hz).
     held_at = first_hold_after(g, t_kill)
     last_plan = max(_stamp(p) for p in w.plans_since(t0))
-    assert held_at - last_plan <= 2 * COMMAND_TIMEOUT + 0.01, (held_at, last_plan)
+    assert held_at - max(last_plan, t_kill) <= 2 * COMMAND_TIMEOUT + 0.03, (
+        f"HOLDING at {held_at:.3f} s, last plan stamped {last_plan:.3f} s, killed at "
+        f"{t_kill:.3f} s")
     assert_arm_holds(g, held_at + 0.3)
     late = [_stamp(p) for p in w.plans_since(t0) if _stamp(p) > held_at]
     assert not late, f"plans after the MPC died, stamped {late} (hold at {held_at:.3f} s)"

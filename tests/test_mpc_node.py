@@ -163,7 +163,10 @@ def wait_ready(graph, mpc: MpcNode) -> None:
 
 def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_path):
     graph = in_process_graph
-    start_hardware(graph, tmp_path)
+    # At half speed: the real-time MPC then replans as often per second of sim time on a busy
+    # 2-core CI host as at full speed on a quiet one (at full speed there, once 11 cm off the
+    # pack pose at the base).
+    start_hardware(graph, tmp_path, speed_factor=0.5)
     mpc = start_mpc(graph)
     client = Client(graph)
     wait_ready(graph, mpc)
@@ -192,8 +195,8 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
     assert 0.0 < result.execution_time < 20.0, result.execution_time
     # At FINE-TUNE the carton is within the base tolerance (1.5 cm) of the pack height; INSERT
     # does not bound x and y (the paper's: reaching the base comes first, FINE-TUNE refines),
-    # so this is a sanity bound: 0.7-1.9 cm on a quiet machine, 6.0 cm once on a loaded CI
-    # host, where the real-time MPC replans less often.
+    # so this is a sanity bound: 0.7-1.9 cm on a quiet machine at full speed, 6.0 and 11.2 cm
+    # on a loaded CI host, where the real-time MPC replans less often per second of sim time.
     assert result.final_distance < 0.08, result.final_distance
     assert math.isfinite(result.mean_ee_force) and result.mean_ee_force >= 0.0
     print(f"FINE-TUNE after {result.execution_time:.2f} s of sim time, {wall:.1f} s wall, "

@@ -52,7 +52,7 @@ from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: 
 from packitin_mpc.costs import load_weights  # noqa: E402
 from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate  # noqa: E402
-from packitin_sim.scene import generate_scene  # noqa: E402
+from packitin_sim.scene import GeneratorSettings, generate_scene  # noqa: E402
 from packitin_sim.world import World, WorldOptions  # noqa: E402
 
 try:
@@ -150,7 +150,7 @@ class MocapThroughEstimator:
 def run_scene(job: dict) -> dict:
     seed = job["seed"]
     wall = time.perf_counter()
-    scene = generate_scene(seed)
+    scene = generate_scene(seed, settings=GeneratorSettings(free_space=job["free_space"]))
     plan_seed = seed if job["plan_seed"] == "scene" else int(job["plan_seed"])
     with PlacementPlanner(scene, planner_settings(job["planner_set"])) as planner:
         world = World(scene, WorldOptions(held_mode=job["held_mode"]))
@@ -238,6 +238,9 @@ def main() -> None:
     parser.add_argument("--plan-from", choices=["scene", "settled"], default="scene",
                         help="plan from the generated poses, or from the poses after the "
                              "benchmark's settling burst (0.5 s, the arm holding)")
+    parser.add_argument("--free-space", choices=("reduced", "reachable", "none"),
+                        default="reduced", help="the scenes' kind (run_benchmark.py's default "
+                        "is reachable; scenes of a seed that makes none are errors)")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of sim time")
     parser.add_argument("--held-mode", default="rigid", choices=["rigid", "suction"])
     parser.add_argument("--force-limit", type=float, default=0.0,
@@ -283,7 +286,7 @@ def main() -> None:
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
                  replans=args.replans, replan_as_retry=args.replan_as_retry,
                  delayed=args.plan_delay == "cycle", objects=args.objects,
-                 plan_from=args.plan_from)
+                 plan_from=args.plan_from, free_space=args.free_space)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -324,6 +327,7 @@ def main() -> None:
                "goal_yaw": not args.no_yaw, "replans": args.replans,
                "replan_as_retry": args.replan_as_retry, "plan_delay": args.plan_delay,
                "objects": args.objects, "plan_seed": args.plan_seed, "plan_from": args.plan_from,
+               "free_space": args.free_space,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

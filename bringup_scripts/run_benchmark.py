@@ -4,7 +4,7 @@
     run_benchmark.py [--scenes 100] [--seed 0] [--methods packitin uninformed_physics
                      uninformed_pose] [--profile ideal|realistic|realistic_occluded]
                      [--workers 1] [--out DIR]
-                     [--bags] [--free-space reduced|none] [--mode lockstep|realtime]
+                     [--bags] [--free-space reachable|reduced|none] [--mode lockstep|realtime]
                      [--time-limit 20] [--params YAML]
 
 The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
@@ -79,7 +79,7 @@ class Trial:
 
 
 def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True,
-                free_space: str = "reduced") -> list:
+                free_space: str = "reachable") -> list:
     """(seed, file) of the first `count` seeds from first_seed whose scenes can be made, with
     the generator's free_space setting (packitin_sim.scene.GeneratorSettings)."""
     from tqdm import tqdm
@@ -359,9 +359,11 @@ def parse_args(argv):
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("out/benchmark"))
     parser.add_argument("--bags", action="store_true", help="record a bag of every trial")
-    parser.add_argument("--free-space", choices=("reduced", "none"), default="reduced",
-                        help="scenes: the carton fits only snugly (reduced, default) or nowhere "
-                             "without touching (none)")
+    parser.add_argument("--free-space", choices=("reachable", "reduced", "none"),
+                        default="reachable",
+                        help="scenes: the carton fits only snugly, where the tool can set it "
+                             "down (reachable, default), anywhere, flush against a wall too "
+                             "(reduced), or nowhere without touching (none)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")

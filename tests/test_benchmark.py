@@ -43,7 +43,7 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
     assert sorted(last) == sorted(METHODS)
     results = json.loads((out / "results.json").read_text())
     assert results["config"]["scenes"] == 2 and results["config"]["mode"] == "lockstep"
-    assert results["config"]["free_space"] == "reduced"
+    assert results["config"]["free_space"] == "reachable"
     assert results["config"]["commit"] not in ("", "unknown")  # the code the trials ran
     assert len(results["config"]["seeds"]) == 2
     trials = results["trials"]

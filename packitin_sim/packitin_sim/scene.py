@@ -28,6 +28,7 @@ from packitin_sim.catalogue import (
     add_object,
     load_catalogue,
 )
+from packitin_sim.panda import PUMP_HOUSING_RADIUS
 
 SCENE_FORMAT = "packitin_scene/1"
 DEFAULT_TIMESTEP = 0.002
@@ -358,7 +359,7 @@ def _placement_grid(container: Container, grid: float) -> tuple[np.ndarray, floa
 
 def has_collision_free_placement(
     scene: Scene, grid: float = 0.0025, yaws: int = 72, certify: bool = True,
-    clearance: float = 0.0,
+    clearance: float = 0.0, tool_radius: float = 0.0,
 ) -> bool:
     """Whether the object to pack fits upright on the container floor without touching anything.
 
@@ -374,9 +375,12 @@ def has_collision_free_placement(
 
     clearance: the footprint is first grown by this much on every side (m): True then means
     the object fits with at least that room all round.
+
+    tool_radius: the footprint's centre also stays this far from every inner wall (m): where
+    a tool wider than the object, reaching below the walls' top, can set it down.
     """
     shrink = (_covering_distance(scene, grid, yaws) if certify else 0.0) - clearance
-    return _first_free_sample(scene, grid, yaws, shrink) is not None
+    return _first_free_sample(scene, grid, yaws, shrink, tool_radius) is not None
 
 
 def find_collision_free_placement(
@@ -414,10 +418,11 @@ def _covering_distance(scene: Scene, grid: float, yaws: int) -> float:
 
 
 def _first_free_sample(
-    scene: Scene, grid: float, yaws: int, shrink: float
+    scene: Scene, grid: float, yaws: int, shrink: float, tool_radius: float = 0.0
 ) -> tuple[float, float, float] | None:
     """First lattice sample (x, y, yaw in the container frame) where the footprint, shrunk by
-    `shrink`, is inside the walls and overlaps no object's shadow; None if there is none."""
+    `shrink`, is inside the walls, its centre at least `tool_radius` from them, and overlaps no
+    object's shadow; None if there is none."""
     container = scene.container
     obj = scene.object_to_pack_spec
     half_x, half_y = _footprint_half_extents(scene)
@@ -443,8 +448,8 @@ def _first_free_sample(
         # Walls: the footprint's bounding box must stay within the inner floor (touching is free).
         reach_x = half_x * abs(cos_yaw) + half_y * abs(sin_yaw)
         reach_y = half_x * abs(sin_yaw) + half_y * abs(cos_yaw)
-        free = (np.abs(points[:, 0]) <= 0.5 * container.width - reach_x) & (
-            np.abs(points[:, 1]) <= 0.5 * container.length - reach_y
+        free = (np.abs(points[:, 0]) <= 0.5 * container.width - max(reach_x, tool_radius)) & (
+            np.abs(points[:, 1]) <= 0.5 * container.length - max(reach_y, tool_radius)
         )
         for shadow, normals, low, high in obstacles:
             if not free.any():
@@ -548,9 +553,15 @@ class GeneratorSettings:
     #   the paper's scenes in our physics: on four such scenes not one of 1200 sampled poses let
     #   a straight, force-limited (30-60 N) descent of the carton reach the floor, not even the
     #   pose of least overlap: it lands on the flat top of what it overlaps, which a push from
-    #   above cannot move (README, "Scenes").
+    #   above cannot move (README, "Scenes");
+    # - "reachable": "reduced", where the fitting place is also one the robot can set it down:
+    #   its centre at least tool_radius from every wall. The pump housing is wider than the
+    #   carton (40 mm radius against 31.5 mm) and reaches below the walls' top, so a carton
+    #   can not go flush against a wall; a "reduced" scene whose only fitting places are there
+    #   asks for a push from above as "none" does (the benchmark's default kind).
     free_space: str = "reduced"
     free_clearance: float = 0.01  # m
+    tool_radius: float = PUMP_HOUSING_RADIUS + 0.004  # m, the planner's tool_radius
 
     def __post_init__(self) -> None:
         if self.free_space not in FREE_SPACE_MODES:
@@ -558,9 +569,11 @@ class GeneratorSettings:
                              f"{self.free_space!r}")
         if not (math.isfinite(self.free_clearance) and self.free_clearance > 0.0):
             raise ValueError(f"free_clearance must be > 0 m, got {self.free_clearance!r}")
+        if not (math.isfinite(self.tool_radius) and self.tool_radius >= 0.0):
+            raise ValueError(f"tool_radius must be >= 0 m, got {self.tool_radius!r}")
 
 
-FREE_SPACE_MODES = ("reduced", "none")
+FREE_SPACE_MODES = ("reduced", "reachable", "none")
 
 
 class SceneGenerationError(RuntimeError):
@@ -641,6 +654,9 @@ def _free_space_rejection(scene: Scene, settings: GeneratorSettings) -> str | No
         return "free placement" if has_collision_free_placement(scene, grid, yaws) else None
     if not has_collision_free_placement(scene, grid, yaws, certify=False):
         return "no free placement"
+    if settings.free_space == "reachable" and not has_collision_free_placement(
+            scene, grid, yaws, certify=False, tool_radius=settings.tool_radius):
+        return "no reachable free placement"
     if has_collision_free_placement(scene, grid, yaws, certify=False,
                                     clearance=settings.free_clearance):
         return "roomy"

@@ -204,6 +204,8 @@ def test_generator_settings_reject_unknown_free_space():
         GeneratorSettings(free_space="roomy")
     with pytest.raises(ValueError, match="free_clearance"):
         GeneratorSettings(free_clearance=0.0)
+    with pytest.raises(ValueError, match="tool_radius"):
+        GeneratorSettings(tool_radius=-0.01)
 
 
 @pytest.mark.parametrize("timestep", [0.002, 0.006])
@@ -337,6 +339,33 @@ def test_a_slot_fits_only_when_wide_enough(catalogue, gap, fits):
     assert has_collision_free_placement(scene) is fits
     best = PlacementProbe(scene).best_clearance(np.random.default_rng(1), 1000, 5, 40)
     assert (best >= -1e-6) is fits
+
+
+def test_a_slot_flush_against_a_wall_is_out_of_the_tools_reach(catalogue):
+    # One slab fills the floor but for a 70 mm slot along the x- wall: the 63 mm carton fits
+    # there, but its centre would be 35 mm from the wall, inside the pump housing's radius.
+    width, length = catalogue.container.width, catalogue.container.length
+    gap = 0.070
+    objects = [(slab("rest", width - gap, length), (gap / 2, 0.0), 0.0)]
+    scene = hand_built(catalogue, objects)
+    tool = GeneratorSettings().tool_radius
+    assert has_collision_free_placement(scene, certify=False)
+    assert not has_collision_free_placement(scene, certify=False, tool_radius=tool)
+    # The same slot in the middle of the floor is within reach.
+    halves = (width - gap) / 2
+    middle = [(slab("left", halves, length), (-(gap + halves) / 2, 0.0), 0.0),
+              (slab("right", halves, length), ((gap + halves) / 2, 0.0), 0.0)]
+    assert has_collision_free_placement(hand_built(catalogue, middle), certify=False,
+                                        tool_radius=tool)
+
+
+def test_reachable_scenes_have_a_free_placement_the_tool_reaches(catalogue):
+    settings = GeneratorSettings(free_space="reachable")
+    scene = generate_scene(SEEDS[0], catalogue, settings=settings)
+    assert scene.info["free_space"] == "reachable"
+    assert has_collision_free_placement(scene, certify=False, tool_radius=settings.tool_radius)
+    assert not has_collision_free_placement(scene, certify=False,
+                                            clearance=settings.free_clearance)
 
 
 def test_objects_above_the_carton_height_do_not_block(catalogue):

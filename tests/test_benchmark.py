@@ -67,7 +67,7 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
     markdown = (out / "results.md").read_text()
     assert "| PackItIn | 0 / 2 |" in markdown and "93 / 100" in markdown
     assert (out / "failure_metrics.png").stat().st_size > 10_000
-    assert len(list((out / "scenes_reduced").glob("scene_*.yaml"))) == 2
+    assert len(list((out / "scenes_reachable").glob("scene_*.yaml"))) == 2
     lines = (out / "trials.jsonl").read_text().splitlines()
     assert sorted(json.loads(line)["trial"] for line in lines) == list(range(6))
 

@@ -12,6 +12,7 @@ line. Usage:
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
                 [--cycle 0.04] [--replans 1 [--replan-as-retry]]
                 [--plan-delay cycle|none] [--objects truth|estimator]
+                [--free-space reduced|reachable|none]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
 cycle after its state): 0.04 s by default, as the graph's lockstep_lead; in real time on two
@@ -20,6 +21,9 @@ cores about 0.14 s.
 --plan-delay none: each plan acts at once, from the state it was made from (the graph's
 lockstep hardware without its controller.command_delay). --objects estimator: the MPC gets
 the object states from mocap frames through the physics estimator, as in the graph.
+
+--free-space: the scenes' kind (packitin_sim.scene.GeneratorSettings); reduced by default, as
+the loop's figures in the README were measured; run_benchmark.py runs reachable scenes.
 
 --replans N: after an INSERT stalls, plan the placement again from where the objects are now
 and go for that goal instead (at most N times a scene; the MPC node's new_placements.max).

@@ -11,6 +11,9 @@ pre_pack_yaw_tolerance of it. And an INSERT that stalls (no lower by stall_progr
 stall_time) goes back to PRE-PACK, up to max_retries times: the carton lifts, lines up over the
 pack pose within retry_tolerance and inserts again (a carton that caught a neighbour's rim
 stayed on it until the time limit; more iterations per second of the MPC made that likelier).
+A retry back up at the pre-pack height that stops getting closer to the pre-pack pose (by
+stall_progress in stall_time) goes on within pre_pack_tolerance, the first PRE-PACK's: one
+stood 1.9 cm off for 14 s, joint 7's limit cost balancing the pull of the pose.
 """
 
 from __future__ import annotations
@@ -72,6 +75,8 @@ class PackingTask:
         self.stalls = 0         # ... of them this task's own
         self._lowest = np.inf  # the lowest held height of this INSERT ...
         self._stalled_steps = 0  # ... and the steps since it last got stall_progress lower
+        self._closest = np.inf  # a retry's closest x-y distance to the pre-pack pose ...
+        self._lining_up_steps = 0  # ... and the steps since it last got stall_progress closer
 
     @property
     def pre_pack_position(self) -> np.ndarray:
@@ -122,6 +127,15 @@ class PackingTask:
         height_ok = offset[2] > -th.pre_pack_tolerance if retrying \
             else offset[2] < th.pre_pack_tolerance
         at_base = p[2] - self.pack_position[2] < th.base_tolerance and self.inside(p)
+        if self.stage == PRE_PACK and retrying:
+            if not height_ok:  # still on its way up: lining up has not begun
+                self._closest, self._lining_up_steps = np.inf, 0
+            elif sideways < self._closest - th.stall_progress:
+                self._closest, self._lining_up_steps = sideways, 0
+            else:
+                self._lining_up_steps += max(0, int(elapsed_steps))
+            if self._lining_up_steps * self.timestep >= th.stall_time:
+                tolerance = th.pre_pack_tolerance  # no closer: the first PRE-PACK's will do
         if self.stage == PRE_PACK and retrying and at_base and sideways < th.pre_pack_tolerance:
             self.stage = FINE_TUNE  # the carton came loose on its way up and went down
         elif self.stage == PRE_PACK and sideways < tolerance \
@@ -142,6 +156,7 @@ class PackingTask:
                     self.retries += 1
                     self.stalls += 1
                     self.stage = PRE_PACK
+                    self._closest, self._lining_up_steps = np.inf, 0
         if self.stage == FINE_TUNE and self.distance(p) < th.fine_tune_tolerance:
             self.stage = DONE
         return self.stage

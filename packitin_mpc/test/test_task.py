@@ -85,3 +85,25 @@ def test_a_goal_replacing_a_stalled_one_starts_as_its_retry():
     task.update(task.pre_pack_position)
     assert set(_hold(task, low, 2 * th.stall_time)) == {INSERT}, "max_retries reached"
     assert task.stalls == 1
+
+
+def test_a_retry_that_stops_lining_up_goes_on_within_the_first_tolerance():
+    """Up at the pre-pack height but 1.9 cm off, and no closer for stall_time: the retry
+    inserts; while it still gets closer, or beyond pre_pack_tolerance, it does not."""
+    task = _inserting()
+    th = task.thresholds
+    _hold(task, PACK + [0.0, 0.0, 0.066], th.stall_time + 0.1)
+    assert task.stage == PRE_PACK and task.retries == 1
+    off = task.pre_pack_position + [0.0, 0.019, 0.0]
+    stages = _hold(task, off, th.stall_time + 0.2)
+    assert stages[0] == PRE_PACK and stages[-1] == INSERT
+    # one that keeps closing in by more than stall_progress per stall_time waits
+    closing = _inserting()
+    _hold(closing, PACK + [0.0, 0.0, 0.066], th.stall_time + 0.1)
+    for k in range(60):  # 2.5 s, 1 mm closer every 0.2 s
+        y = 0.029 - 0.001 * (k // 5)
+        assert closing.update(closing.pre_pack_position + [0.0, y, 0.0], 7) == PRE_PACK
+    far = _inserting()
+    _hold(far, PACK + [0.0, 0.0, 0.066], th.stall_time + 0.1)
+    assert set(_hold(far, far.pre_pack_position + [0.0, 1.5 * th.pre_pack_tolerance, 0.0],
+                     2 * th.stall_time)) == {PRE_PACK}

@@ -21,6 +21,15 @@ planner:
     # Beyond the paper: the pump housing (4 cm radius) goes below the walls' top when the carton
     # is at the floor; its disc, with 4 mm of room, must fit inside the walls too (0 = ignore).
     tool_radius: 0.044            # m
+    # Beyond the paper: the 16 cheapest samples are also brought down from
+    # above the objects under them, held upright as the arm holds the carton, at 0.2 m/s and
+    # 10 N besides its weight; what one stays above the floor by (beyond 3 mm) is added to J
+    # at w_z, so a pose on a box's flat top loses to one the carton can reach (0 = off).
+    descent_candidates: 16
+    descent_speed: 0.2            # m/s
+    descent_force: 10.0           # N
+    descent_settle_steps: 10
+    descent_tolerance: 0.003      # m
     threads: 2                    # rollout threads, pinned (results reproducible per count)
     timestep: 0.006               # s, the planner's physics step (the MPC's)
     state_source: estimator       # estimator (/estimator/objects) | ground_truth (/ground_truth/objects)

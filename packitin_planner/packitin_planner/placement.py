@@ -79,6 +79,12 @@ STRATEGIES = (STRATEGY_PHYSICS_INFORMED, STRATEGY_RANDOM)
 
 # Where the object to pack waits in the model's qpos0 (every rollout teleports it anyway).
 _PARKING_HEIGHT = 1.0  # m above the container floor
+# Where a descent starts: this far above the highest object under the footprint.
+_DESCENT_START_GAP = 0.005  # m
+# The descending object is this much narrower on every side: a sample flush against a wall or a
+# neighbour (the sampling room allows it) touches it at zero distance, and the friction of that
+# soft contact held a 15 N descent to a sixth of its speed.
+_DESCENT_SIDE_CLEARANCE = 0.001  # m
 # Samples per rollout job. Samples differ in cost (1.7-5.3 ms on one core), and mujoco.rollout's
 # default of S / 20 per job left a thread idle for 1-3 % of a plan; with 2 the loss is 0.1 %.
 ROLLOUT_CHUNK_SIZE = 2
@@ -129,6 +135,20 @@ class PlannerSettings:
     # floor (the disc crossed a wall, by up to 4.6 mm, at 11 of the poses planned for 16
     # generated scenes). 0 = ignore the tool.
     tool_radius: float = panda.PUMP_HOUSING_RADIUS + 0.004
+    # Beyond the paper: the arm brings the object down from above, so a sample whose footprint
+    # covers a centimetre of a neighbour's flat top is one the object lands on, though the
+    # teleported sample's physics resolves that overlap sideways, for the price of a small
+    # push. So the descent_candidates cheapest samples are also brought down (descend): the
+    # object, unpadded and a millimetre narrower, held at the sample's x, y and yaw as stiffly
+    # as the arm holds it, from just above the highest object under it, at descent_speed and
+    # pushed down by descent_force besides its weight, then for descent_settle_steps more.
+    # What it stays above the floor by, beyond descent_tolerance, is a rise like any other:
+    # w_z times it is added to J, and the answer is the cheapest of these. 0 = the paper's J.
+    descent_candidates: int = 16
+    descent_speed: float = 0.2  # m/s
+    descent_force: float = 10.0  # N
+    descent_settle_steps: int = 10
+    descent_tolerance: float = 0.003  # m
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.
@@ -138,9 +158,10 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         problems = []
         for name in ("num_samples", "settle_steps", "max_samples", "max_settle_steps",
-                     "presettle_steps"):
+                     "presettle_steps", "descent_candidates", "descent_settle_steps"):
             value = getattr(self, name)
-            low = 0 if name == "presettle_steps" else 1
+            low = 0 if name in ("presettle_steps", "descent_candidates",
+                                "descent_settle_steps") else 1
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 problems.append(f"{name} must be an integer >= {low}, got {value!r}")
         if len(self.weights) != 3 or not all(
@@ -152,7 +173,8 @@ class PlannerSettings:
         if isinstance(self.refine_elites, bool) or not isinstance(
                 self.refine_elites, (int, np.integer)) or self.refine_elites < 1:
             problems.append(f"refine_elites must be an integer >= 1, got {self.refine_elites!r}")
-        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding", "tool_radius"):
+        for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding", "tool_radius",
+                     "descent_force", "descent_tolerance"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 problems.append(f"{name} must be finite and >= 0, got {value!r}")
@@ -160,6 +182,8 @@ class PlannerSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 problems.append(f"{name} must be finite and >= 0, got {value!r}")
+        if not (math.isfinite(self.descent_speed) and self.descent_speed > 0.0):
+            problems.append(f"descent_speed must be finite and > 0, got {self.descent_speed!r}")
         if not (math.isfinite(self.timestep) and 0.0 < self.timestep <= 0.05):
             problems.append(f"timestep must be in (0, 0.05] s, got {self.timestep!r}")
         if isinstance(self.threads, bool) or not 0 <= int(self.threads) <= 256:
@@ -199,6 +223,8 @@ class PlacementResult:
     settled_quat: np.ndarray
     displacement_cost: float
     lasting_penetrations: int
+    descent_rise: float  # m the chosen sample stayed above the floor when brought down (nan: not)
+    descended: np.ndarray  # indices of the samples brought down (the descent_candidates cheapest)
     initial_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # placed objects, pre-settled
     settled_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # every object, after M steps
     num_samples: int
@@ -268,6 +294,7 @@ class PlacementPlanner:
         self._thread_data = [mujoco.MjData(m) for _ in range(max(1, self._threads))]
         self._data = mujoco.MjData(m)  # for initial states and collision checks
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
+        self._descent_models: list[mujoco.MjModel] = []  # built on first use, one per candidate
 
     @property
     def settings(self) -> PlannerSettings:
@@ -315,6 +342,107 @@ class PlacementPlanner:
         model.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
         model.opt.tolerance = SOLVER_TOLERANCE
         return model
+
+    def _build_descent_model(self) -> mujoco.MjModel:
+        """The scene with the object to pack (1 mm narrower) on one slide joint along the
+        container's z, pushed by a motor: the arm's stiff hold, at the x, y and yaw that each
+        copy's body pose gives it."""
+        spec = build_scene_spec(self.scene, timestep=self.settings.timestep,
+                                include_ground=False)
+        body = add_object(spec, _padded(self.object_spec, -_DESCENT_SIDE_CLEARANCE),
+                          self.object_name, free=False)
+        joint = f"{self.object_name}_descent"
+        body.add_joint(name=joint, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0])
+        spec.add_actuator(name="descent_push", target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        model = spec.compile()
+        model.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE  # as in _build_model
+        model.opt.tolerance = SOLVER_TOLERANCE
+        return model
+
+    def _descent_models_for(self, count: int) -> list[mujoco.MjModel]:
+        if not self._descent_models:
+            model = self._build_descent_model()
+            self._descent_models.append(model)
+            self._descent_data = [mujoco.MjData(model) for _ in range(max(1, self._threads))]
+            self._descent_scratch = mujoco.MjData(model)
+            qpos_offset = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
+            self._descent_joint = model.joint(f"{self.object_name}_descent").id
+            self._descent_slide = qpos_offset + model.jnt_qposadr[self._descent_joint]
+            self._descent_body = model.body(self.object_name).id
+        while len(self._descent_models) < count:
+            self._descent_models.append(copy.copy(self._descent_models[0]))
+        return self._descent_models[:count]
+
+    def _placed_boxes(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Container-frame axis-aligned boxes of the placed objects in `start`: centres (n, 3)
+        and half extents (n, 3)."""
+        m, d = self.model, self._data
+        mujoco.mj_setState(m, d, start, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_fwdPosition(m, d)
+        geoms = [m.body(name).geomadr[0] for name in self.placed_names]  # one geom each
+        centres = self.container.world_to_container(d.geom_xpos[geoms])
+        rotations = self.container.rotation.T @ d.geom_xmat[geoms].reshape(-1, 3, 3)
+        extents = np.empty((len(geoms), 3))
+        for i, geom in enumerate(geoms):
+            size = m.geom_size[geom]
+            if m.geom_type[geom] == mujoco.mjtGeom.mjGEOM_BOX:
+                extents[i] = np.abs(rotations[i]) @ size
+            else:  # cylinder: the axis's share of the half height, the disc's of the radius
+                axis = rotations[i][:, 2]
+                extents[i] = np.abs(axis) * size[1] + size[0] * np.sqrt(
+                    np.maximum(0.0, 1.0 - axis ** 2))
+        return centres, extents
+
+    def descend(self, start: np.ndarray, positions: np.ndarray,
+                quats: np.ndarray) -> np.ndarray:
+        """How far (m) the object stays above each floor pose (world, (k, 3) and (k, 4)) when
+        brought down onto it held upright; see descent_candidates. It starts just above the
+        highest object under its footprint, at descent_speed, the speed its weight and
+        descent_force reach against the slide's damping: slowly enough that a flat top it
+        meets is met by its bottom face (at 6 ms a step, a fall from above the objects came
+        through a box's edge 8 mm deep, and the contact pushed sideways)."""
+        positions, quats = np.atleast_2d(positions), np.atleast_2d(quats)
+        count = len(positions)
+        models = self._descent_models_for(count)
+        for model, pos, quat in zip(models, positions, quats, strict=True):
+            model.body_pos[self._descent_body] = pos
+            model.body_quat[self._descent_body] = quat
+        base = models[0]
+        settings = self.settings
+        speed = float(settings.descent_speed)
+        push = float(settings.descent_force) + self.object_spec.mass * float(
+            np.linalg.norm(base.opt.gravity))
+        base.dof_damping[base.jnt_dofadr[self._descent_joint]] = push / speed
+        for model in models[1:]:
+            model.dof_damping[:] = base.dof_damping
+
+        centres, extents = self._placed_boxes(start)
+        local = self.container.world_to_container(positions)
+        yaws = np.array([self._container_yaw(q) for q in quats])
+        reach = np.column_stack(self._reach(yaws))  # (k, 2), the object as it is
+        overlaps = np.all(np.abs(local[:, None, :2] - centres[None, :, :2])
+                          < reach[:, None, :] + extents[None, :, :2], axis=2)  # (k, n)
+        tops = np.where(overlaps, (centres[:, 2] + extents[:, 2])[None, :], 0.0)
+        lifts = (tops.max(axis=1) if tops.size else np.zeros(count)) + _DESCENT_START_GAP
+
+        scratch = self._descent_scratch
+        mujoco.mj_resetData(base, scratch)
+        placed_qpos = 7 * len(self.placed_names)  # free joints first, in the same order
+        scratch.qpos[:placed_qpos] = self._data.qpos[:placed_qpos]  # start, from _placed_boxes
+        scratch.qvel[base.jnt_dofadr[self._descent_joint]] = -speed
+        state = np.empty(mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+        mujoco.mj_getState(base, scratch, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        initial = np.tile(state, (count, 1))
+        initial[:, self._descent_slide] = lifts  # the slide's 0 is the sampled floor pose
+        # Long enough to come down from the highest start, and a few steps to settle.
+        steps = int(math.ceil(lifts.max() / (speed * base.opt.timestep))) + int(
+            settings.descent_settle_steps)
+        control = np.full((count, 1, 1), -float(settings.descent_force))
+        states, _ = self._rollout.rollout(
+            models, self._descent_data, initial, control, nstep=steps,
+            initial_warmstart=np.zeros((count, base.nv)))
+        heights = states[:, -1, self._descent_slide]
+        return np.where(np.isfinite(heights), heights, np.inf)
 
     def _check_fits(self) -> None:
         reach_x, reach_y = self._reach(np.array([0.0, 0.5 * np.pi]))
@@ -527,7 +655,20 @@ class PlacementPlanner:
         if not np.isfinite(evaluation.costs).any():
             raise PlanningInputError("the physics diverged in every sample: check the state "
                                      "(objects far inside each other?) and the timestep")
-        best = int(np.argmin(evaluation.costs))  # first of equal costs: deterministic
+        costs = evaluation.costs.copy()
+        descent_rise, probed = math.nan, np.arange(0)
+        best = int(np.argmin(costs))  # first of equal costs: deterministic
+        if strategy != STRATEGY_RANDOM and self.settings.descent_candidates > 0:
+            finite = np.flatnonzero(np.isfinite(costs))
+            probed = finite[np.argsort(costs[finite], kind="stable")][
+                :self.settings.descent_candidates]
+            rises = self.descend(start_state, positions[probed], quats[probed])
+            costs[probed] += self.settings.weights[2] * np.maximum(
+                0.0, rises - self.settings.descent_tolerance)
+            if np.isfinite(costs[probed]).any():
+                # Among the probed only: the others' J is a lower bound of what they would cost.
+                pick = int(np.argmin(costs[probed]))
+                best, descent_rise = int(probed[pick]), float(rises[pick])
         sampled_pos, sampled_quat = positions[best].copy(), quats[best].copy()
         settled_pos = evaluation.settled_positions[best, -1].copy()
         settled_quat = evaluation.settled_quats[best, -1].copy()
@@ -543,12 +684,13 @@ class PlacementPlanner:
             strategy=strategy, object_name=self.object_name,
             pack_pos=pack_pos, pack_quat=pack_quat,
             collision_objects=self._collisions(start_state, sampled_pos, sampled_quat),
-            cost=float(evaluation.costs[best]), costs=evaluation.costs.copy(),
+            cost=float(costs[best]), costs=costs,
             candidate_positions=positions, candidate_yaws=yaws, best_index=best,
             sampled_pos=sampled_pos, sampled_quat=sampled_quat,
             settled_pos=settled_pos, settled_quat=settled_quat,
             displacement_cost=float(evaluation.displacement_costs[best]),
             lasting_penetrations=int(evaluation.lasting_penetrations[best]),
+            descent_rise=descent_rise, descended=probed,
             initial_poses=self.poses_in(start_state), settled_poses=settled_poses,
             num_samples=samples, settle_steps=steps, seed=int(seed),
             planning_time=time.perf_counter() - start, notes=notes)

@@ -59,7 +59,8 @@ DEFAULT_FRAME = "world"
 # Parameters that change the planner's costs or sample counts: settable while running.
 _COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
                     "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw",
-                    "tool_radius")
+                    "tool_radius", "descent_candidates", "descent_speed", "descent_force",
+                    "descent_settle_steps", "descent_tolerance")
 
 
 class PlannerNode(Node):
@@ -103,6 +104,19 @@ class PlannerNode(Node):
             tool_radius=p("tool_radius", defaults.tool_radius, "m: where the pump housing goes "
                           "below the walls' top, its disc of this radius must fit inside them "
                           "too (0 = ignore the tool, the paper's planner)", low=0.0, high=0.2),
+            descent_candidates=p("descent_candidates", defaults.descent_candidates, "how many "
+                                 "of the cheapest samples are also brought down from above, "
+                                 "held upright, their rise added to J (0 = the paper's J)",
+                                 low=0, high=defaults.max_samples),
+            descent_speed=p("descent_speed", defaults.descent_speed, "m/s, how fast a descent "
+                            "comes down", low=0.01, high=2.0),
+            descent_force=p("descent_force", defaults.descent_force, "N a descent pushes down "
+                            "with besides the object's weight", low=0.0, high=100.0),
+            descent_settle_steps=p("descent_settle_steps", defaults.descent_settle_steps,
+                                   "physics steps a descent goes on for after the time to "
+                                   "come down from its start", low=0, high=1000),
+            descent_tolerance=p("descent_tolerance", defaults.descent_tolerance, "m a descent "
+                                "may end above the floor at no cost", low=0.0, high=0.1),
             threads=p("threads", defaults.threads, "rollout threads (pinned: results are "
                       "reproducible for a given count); 0 = the service thread", read_only=True,
                       low=0, high=256),
@@ -170,7 +184,12 @@ class PlannerNode(Node):
             refine_spread_xy=float(values["refine_spread_xy"]),
             refine_spread_yaw=float(values["refine_spread_yaw"]),
             object_padding=float(values["object_padding"]),
-            tool_radius=float(values["tool_radius"]))
+            tool_radius=float(values["tool_radius"]),
+            descent_candidates=int(values["descent_candidates"]),
+            descent_speed=float(values["descent_speed"]),
+            descent_force=float(values["descent_force"]),
+            descent_settle_steps=int(values["descent_settle_steps"]),
+            descent_tolerance=float(values["descent_tolerance"]))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         values = dict(self.params)

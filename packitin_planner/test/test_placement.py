@@ -110,7 +110,9 @@ def test_without_a_free_gap_the_pose_pushes_objects_and_everything_stays_inside(
     for name, (pos, _) in full_plan.settled_poses.items():  # the paper's t_z < h_max, explicitly
         assert container_frame(pos)[2] < CONTAINER.h_max, name
     assert full_plan.samples_evaluated == 300 and full_plan.settle_steps == 30
-    assert full_plan.cost == pytest.approx(float(full_plan.costs.min()))
+    # the cheapest of the samples brought down (the others' J is a lower bound)
+    assert full_plan.best_index in full_plan.descended
+    assert full_plan.cost == pytest.approx(float(full_plan.costs[full_plan.descended].min()))
     assert full_plan.costs[full_plan.best_index] == full_plan.cost
 
 
@@ -142,7 +144,11 @@ def test_the_chosen_cost_is_lower_than_the_median_random_pose(full_planner, full
         assert abs(x) < 0.5 * CONTAINER.width and abs(y) < 0.5 * CONTAINER.length
         random_costs.append(random.cost)
     assert full_plan.cost < np.median(random_costs)
-    assert full_plan.cost < np.median(full_plan.costs)
+    # its J without the descent's rise (every sample has that J; the probed ones more)
+    settings = full_planner.settings
+    rise_cost = settings.weights[2] * max(0.0, full_plan.descent_rise
+                                          - settings.descent_tolerance)
+    assert full_plan.cost - rise_cost < np.median(full_plan.costs)
 
 
 def test_the_same_seed_gives_the_same_answer(full_planner, full_plan):
@@ -262,15 +268,26 @@ def test_poses_of_other_objects_in_the_state_are_ignored(full_planner):
     (dict(refine_elites=0), "refine_elites must be an integer"),
     (dict(object_padding=-0.001), "object_padding must be finite and >= 0"),
     (dict(tool_radius=float("nan")), "tool_radius must be finite and >= 0"),
+    (dict(descent_candidates=-1), "descent_candidates must be an integer >= 0"),
+    (dict(descent_speed=0.0), "descent_speed must be finite and > 0"),
+    (dict(descent_force=-1.0), "descent_force must be finite and >= 0"),
 ])
 def test_bad_settings_fail_at_construction(settings, expected):
     with pytest.raises(ValueError, match=expected):
         PlannerSettings(**settings)
 
 
-def test_the_refinement_round_samples_around_the_best_of_the_first(full_planner):
+@pytest.fixture(scope="module")
+def without_descent(full_planner):
+    """The full scene's planner without the descent: its costs are the settle's J."""
+    with PlacementPlanner(full_planner.scene, PlannerSettings(descent_candidates=0)) as planner:
+        yield planner
+
+
+def test_the_refinement_round_samples_around_the_best_of_the_first(without_descent):
     """The last refine_fraction of the S samples scatter around the settled poses of the
     first round's best few, within a few spreads; S stays S."""
+    full_planner = without_descent
     settings = full_planner.settings
     result = full_planner.plan(seed=3, num_samples=60)
     assert len(result.costs) == len(result.candidate_positions) == 60
@@ -337,3 +354,47 @@ def test_the_pump_housing_stays_inside_the_walls_too(full_planner):
     with PlacementPlanner(full_planner.scene, PlannerSettings(tool_radius=0.0)) as plain:
         free, _, _ = plain.sample_poses(2000, np.random.default_rng(0))
     assert room(free).min() < CATALOGUE.object_to_pack.half_extents[0] + 0.002
+
+
+def test_a_carton_brought_down_onto_a_box_top_stays_on_it_and_beside_it_reaches_the_floor(
+        gap_planner):
+    """The upright tea box spans y 0.058..0.133: the carton held 1 cm over its edge comes down
+    on its top (the teleported sample's physics would push the box aside instead); 1 cm clear
+    of it, and at the tea box's bare corner, it reaches the floor."""
+    tea = gap_planner.scene.placed("tea_box")
+    x, y, _ = container_frame(tea.pos)
+    tea_half = CATALOGUE.get("tea_box").half_extents
+    carton_half = CATALOGUE.object_to_pack.half_extents
+    edge = y - tea_half[1]
+    height = CATALOGUE.object_to_pack.height
+    on_top, clear = (CONTAINER.container_to_world(np.array(
+        [x, edge - carton_half[1] + offset, 0.5 * height])) for offset in (0.01, -0.01))
+    quats = np.tile(np.asarray(CONTAINER.quat, float), (2, 1))
+    rises = gap_planner.descend(gap_planner.start_state(None), np.array([on_top, clear]), quats)
+    assert rises[0] == pytest.approx(2.0 * tea_half[2], abs=0.003)  # on the box's top
+    assert abs(rises[1]) < gap_planner.settings.descent_tolerance  # on the floor
+
+
+def test_the_descent_adds_w_z_times_the_rise_to_the_probed_samples_only(full_planner,
+                                                                          full_plan):
+    with PlacementPlanner(full_planner.scene, PlannerSettings(descent_candidates=0)) as plain:
+        paper_j = plain.plan(seed=0)
+    np.testing.assert_array_equal(paper_j.candidate_positions, full_plan.candidate_positions)
+    assert paper_j.descended.size == 0 and math.isnan(paper_j.descent_rise)
+    probed = full_plan.descended
+    settings = full_planner.settings
+    assert len(probed) == settings.descent_candidates
+    cheapest = np.argsort(paper_j.costs, kind="stable")[:settings.descent_candidates]
+    np.testing.assert_array_equal(probed, cheapest)
+    rises = full_planner.descend(full_planner.start_state(None),
+                                 full_plan.candidate_positions[probed],
+                                 _quats_of(full_planner, full_plan, probed))
+    expected = paper_j.costs.copy()
+    expected[probed] += settings.weights[2] * np.maximum(0.0, rises - settings.descent_tolerance)
+    np.testing.assert_allclose(full_plan.costs, expected, rtol=0, atol=1e-12)
+    assert full_plan.descent_rise == rises[list(probed).index(full_plan.best_index)]
+
+
+def _quats_of(planner, result, indices):
+    return np.array([planner._poses_at(np.zeros((1, 2)), np.array([yaw]))[1][0]
+                     for yaw in result.candidate_yaws[indices]])

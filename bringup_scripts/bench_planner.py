@@ -11,7 +11,9 @@ the machine hits both alike:
                 found, not resolved): what collision detection and constraint set-up alone
                 cost, near the floor of any solver setting;
   plan          PlacementPlanner.plan(): pre-settle, sampling, the rollout (M steps), the probe
-                step for the lasting penetrations, costs, G;
+                step for the lasting penetrations, the descent of the cheapest samples, costs,
+                G;
+  paper_j       the same plan without the descent (descent_candidates 0): the paper's J;
   service       (unless --no-node) /plan_placement of the planner node run as its own process,
                 as a client sees it.
 The machine's load average is printed with the figures: other processes on the same cores slow
@@ -22,6 +24,7 @@ Usage: bench_planner.py [--seed 0] [--samples 300] [--steps 30]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -136,6 +139,7 @@ def main() -> None:
     settings = PlannerSettings(num_samples=args.samples, settle_steps=args.steps,
                                threads=args.threads)
     planner = PlacementPlanner(scene, settings)
+    paper_planner = PlacementPlanner(scene, dataclasses.replace(settings, descent_candidates=0))
     model = plain_model(planner)
     # The raw rollout starts from exactly the states the plan's rollout starts from.
     start_state = planner.start_state(None)
@@ -157,13 +161,13 @@ def main() -> None:
                         chunk_size=ROLLOUT_CHUNK_SIZE)
         return time.perf_counter() - begin
 
-    def plan() -> float:
+    def plan(which: PlacementPlanner = planner) -> float:
         begin = time.perf_counter()
-        planner.plan(seed=args.seed)
+        which.plan(seed=args.seed)
         return time.perf_counter() - begin
 
-    raw(), raw(no_solver), plan()  # warm-up: first-touch allocations
-    raw_times, plan_times, floor_times = [], [], []
+    raw(), raw(no_solver), plan(), plan(paper_planner)  # warm-up: first-touch allocations
+    raw_times, plan_times, floor_times, paper_times = [], [], [], []
     load_start = os.getloadavg()[0]
     cpu_start = time.process_time()
     wall_start = time.perf_counter()
@@ -171,11 +175,13 @@ def main() -> None:
         raw_times.append(raw())
         plan_times.append(plan())
         floor_times.append(raw(no_solver))
+        paper_times.append(plan(paper_planner))
     busy = (time.process_time() - cpu_start) / (time.perf_counter() - wall_start)
     load_end = os.getloadavg()[0]
     result = planner.plan(seed=args.seed)
     raw_s, plan_s = statistics.median(raw_times), statistics.median(plan_times)
     floor_s = statistics.median(floor_times)
+    paper_s = statistics.median(paper_times)
     steps = args.samples * args.steps
     us_per_step = raw_s * 1e6 / steps * max(1, args.threads)
     print(f"scene {scene.scene_id}: {len(scene.placed_objects)} objects, nv {model.nv}, "
@@ -186,6 +192,8 @@ def main() -> None:
     print(f"plan                    {plan_s * 1e3:7.1f} ms (median of {args.repeats}, min "
           f"{min(plan_times) * 1e3:.1f})")
     print(f"plan / raw rollout      {plan_s / raw_s:7.3f}")
+    print(f"plan, paper's J         {paper_s * 1e3:7.1f} ms (median; no descent): the descent "
+          f"costs {plan_s / paper_s:.2f}x")
     print(f"rollout, no solver its  {floor_s * 1e3:7.1f} ms (median; min "
           f"{min(floor_times) * 1e3:.1f}): near the floor of any solver setting")
     print(f"this process used {busy:.2f} cores while timing (of {args.threads or 1} asked)")
@@ -196,6 +204,7 @@ def main() -> None:
         print(f"/plan_placement (node)  {statistics.median(service) * 1e3:7.1f} ms "
               f"(median of {len(service)} round trips)")
     planner.close()
+    paper_planner.close()
     rollout.close()
     print(json.dumps({
         "benchmark": "planner", "scene_seed": args.seed, "samples": args.samples,
@@ -205,6 +214,7 @@ def main() -> None:
         "plan_min_s": round(min(plan_times), 4), "raw_rollout_min_s": round(min(raw_times), 4),
         "raw_us_per_step_per_thread": round(us_per_step, 1),
         "no_solver_rollout_s": round(floor_s, 4),
+        "paper_j_plan_s": round(paper_s, 4), "plan_vs_paper_j": round(plan_s / paper_s, 3),
         "load_average_start": round(load_start, 2),
         "service_s": round(statistics.median(service), 4) if service else None,
         "cores_used": round(busy, 2), "load_average": round(os.getloadavg()[0], 2),

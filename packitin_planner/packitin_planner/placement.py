@@ -134,7 +134,7 @@ class PlannerSettings:
     # walls too. Without it the housing can land on the rim with the carton 2 cm above the
     # floor (the disc crossed a wall, by up to 4.6 mm, at 11 of the poses planned for 16
     # generated scenes). 0 = ignore the tool.
-    tool_radius: float = panda.PUMP_HOUSING_RADIUS + 0.004
+    tool_radius: float = panda.TOOL_CLEARANCE_RADIUS
     # Beyond the paper: the arm brings the object down from above, so a sample whose footprint
     # covers a centimetre of a neighbour's flat top is one the object lands on, though the
     # teleported sample's physics resolves that overlap sideways, for the price of a small

@@ -69,6 +69,9 @@ PUMP_HOUSING_LENGTH = 0.075
 PUMP_HOUSING_RADIUS = 0.04
 PUMP_NOZZLE_LENGTH = 0.025
 PUMP_NOZZLE_RADIUS = 0.015
+# The housing's radius and 4 mm of room: how far from a wall the planner and the scene generator
+# keep the centre of an object set down where the housing goes below the walls' top.
+TOOL_CLEARANCE_RADIUS = PUMP_HOUSING_RADIUS + 0.004
 PUMP_LENGTH = PUMP_HOUSING_LENGTH + PUMP_NOZZLE_LENGTH
 PUMP_MASS = 0.6
 

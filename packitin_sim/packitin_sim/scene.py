@@ -28,7 +28,7 @@ from packitin_sim.catalogue import (
     add_object,
     load_catalogue,
 )
-from packitin_sim.panda import PUMP_HOUSING_RADIUS
+from packitin_sim.panda import TOOL_CLEARANCE_RADIUS
 
 SCENE_FORMAT = "packitin_scene/1"
 DEFAULT_TIMESTEP = 0.002
@@ -561,7 +561,7 @@ class GeneratorSettings:
     #   asks for a push from above as "none" does (the benchmark's default kind).
     free_space: str = "reduced"
     free_clearance: float = 0.01  # m
-    tool_radius: float = PUMP_HOUSING_RADIUS + 0.004  # m, the planner's tool_radius
+    tool_radius: float = TOOL_CLEARANCE_RADIUS  # m, the planner's tool_radius
 
     def __post_init__(self) -> None:
         if self.free_space not in FREE_SPACE_MODES:

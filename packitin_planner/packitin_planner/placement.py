@@ -71,7 +71,7 @@ import numpy as np
 
 from packitin_sim import panda
 from packitin_sim.catalogue import ObjectSpec, add_object
-from packitin_sim.scene import PlacedObject, Scene, build_scene_spec
+from packitin_sim.scene import PlacedObject, Scene, build_scene_spec, object_aabb
 
 STRATEGY_PHYSICS_INFORMED = "physics_informed"
 STRATEGY_RANDOM = "random"  # the paper's Uninformed Pose baseline
@@ -373,26 +373,6 @@ class PlacementPlanner:
             self._descent_models.append(copy.copy(self._descent_models[0]))
         return self._descent_models[:count]
 
-    def _placed_boxes(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Container-frame axis-aligned boxes of the placed objects in `start`: centres (n, 3)
-        and half extents (n, 3)."""
-        m, d = self.model, self._data
-        mujoco.mj_setState(m, d, start, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        mujoco.mj_fwdPosition(m, d)
-        geoms = [m.body(name).geomadr[0] for name in self.placed_names]  # one geom each
-        centres = self.container.world_to_container(d.geom_xpos[geoms])
-        rotations = self.container.rotation.T @ d.geom_xmat[geoms].reshape(-1, 3, 3)
-        extents = np.empty((len(geoms), 3))
-        for i, geom in enumerate(geoms):
-            size = m.geom_size[geom]
-            if m.geom_type[geom] == mujoco.mjtGeom.mjGEOM_BOX:
-                extents[i] = np.abs(rotations[i]) @ size
-            else:  # cylinder: the axis's share of the half height, the disc's of the radius
-                axis = rotations[i][:, 2]
-                extents[i] = np.abs(axis) * size[1] + size[0] * np.sqrt(
-                    np.maximum(0.0, 1.0 - axis ** 2))
-        return centres, extents
-
     def descend(self, start: np.ndarray, positions: np.ndarray,
                 quats: np.ndarray) -> np.ndarray:
         """How far (m) the object stays above each floor pose (world, (k, 3) and (k, 4)) when
@@ -416,7 +396,11 @@ class PlacementPlanner:
         for model in models[1:]:
             model.dof_damping[:] = base.dof_damping
 
-        centres, extents = self._placed_boxes(start)
+        boxes = [object_aabb(self.scene, PlacedObject(name, pos, quat))
+                 for name, (pos, quat) in self.poses_in(start).items()]
+        low = np.array([box[0] for box in boxes]).reshape(-1, 3)
+        high = np.array([box[1] for box in boxes]).reshape(-1, 3)
+        centres, extents = 0.5 * (low + high), 0.5 * (high - low)
         local = self.container.world_to_container(positions)
         yaws = np.array([self._container_yaw(q) for q in quats])
         reach = np.column_stack(self._reach(yaws))  # (k, 2), the object as it is
@@ -428,7 +412,8 @@ class PlacementPlanner:
         scratch = self._descent_scratch
         mujoco.mj_resetData(base, scratch)
         placed_qpos = 7 * len(self.placed_names)  # free joints first, in the same order
-        scratch.qpos[:placed_qpos] = self._data.qpos[:placed_qpos]  # start, from _placed_boxes
+        mujoco.mj_setState(self.model, self._data, start, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        scratch.qpos[:placed_qpos] = self._data.qpos[:placed_qpos]
         scratch.qvel[base.jnt_dofadr[self._descent_joint]] = -speed
         state = np.empty(mujoco.mj_stateSize(base, mujoco.mjtState.mjSTATE_FULLPHYSICS))
         mujoco.mj_getState(base, scratch, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)

@@ -195,6 +195,8 @@ def run_scene(job: dict) -> dict:
                               "q": np.round(world.arm_state()[0], 3).tolist(),
                               "alpha": plan.stats.step_size,
                               "reg": float(plan.stats.regularization),
+                              "costs": {n: round(c, 4) for n, c in mpc.optimizer.cost_breakdown(
+                                  mpc.task.target()).items() if c > 0.0},
                               "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
                                           for n in G}})
 

@@ -18,6 +18,10 @@
 #                        `margin` (3 mm) of a container wall's inner face, once its bottom is
 #                        within 2 cm above the walls' top (m, saturating at 5 mm; 4 components);
 #                        not in the paper (optional, default 0): see below
+#   approach_height      the first PRE-PACK only: how far the held object's centre is below the
+#                        height that has its bottom 1 cm above the walls' top, while it is more
+#                        than 5 mm (fully from 15 mm) off the pre-pack pose sideways (m); not
+#                        in the paper (optional, default 0): see below
 #   control              joint torque (Nm): not in the paper; a small weight keeps the
 #                        iLQR's control Hessian well conditioned
 scales:
@@ -29,6 +33,7 @@ scales:
   rjv: 1.0
   obstacle_repulsion: 1.0
   wall_clearance: 0.001
+  approach_height: 0.01
   control: 10.0
 or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # Deviations from the paper's Table, measured in closed loop against the emulator:
@@ -45,6 +50,9 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 #   suction releases (11 against 5); in `ideal` 31 of seeds 0-39 against 32. Its weight at
 #   0.1 left housings 1-2 mm from the wall and on the rim; an ee_force weight of 1 in PRE_PACK
 #   besides (a retry lifts among the objects and walls) packed 26 of 40 in `ideal`: not kept.
+# - approach_height, added (weight 1 in PRE_PACK, the first PRE-PACK only; scale 1 cm): the
+#   pre-pack pose has the carton's bottom below the walls' top, and a carton that came down 2-3
+#   cm beside it rested on a wall's rim (or a tall neighbour) until the time ran out.
 # Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
 # of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
 # graph the same 23 of seeds 0-39 (README, Benchmarks) at twice the mean EE force.
@@ -60,6 +68,7 @@ stages:
     rjv: {w: 0.02, w_f: 1.0}
     obstacle_repulsion: {w: 0.0, w_f: 0.0}
     wall_clearance: {w: 1.0, w_f: 1.0}
+    approach_height: {w: 1.0, w_f: 1.0}
     control: {w: 0.001, w_f: 0.0}
   INSERT:
     pos_x: {w: 1.0, w_f: 100.0}

@@ -19,9 +19,9 @@ from packitin_sim import panda
 
 STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
 RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "yaw", "ee_force", "rjl", "rjv",
-             "obstacle_repulsion", "wall_clearance", "control")
+             "obstacle_repulsion", "wall_clearance", "approach_height", "control")
 # Residuals a weights file may leave out (weight 0): not in the paper's Table.
-OPTIONAL_RESIDUALS = ("yaw", "wall_clearance")
+OPTIONAL_RESIDUALS = ("yaw", "wall_clearance", "approach_height")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "config" / "weights.yaml"
 JOINT_MID = 0.5 * (panda.JOINT_LOWER + panda.JOINT_UPPER)
 
@@ -76,7 +76,8 @@ def load_weights(path: str | Path | None = None) -> Weights:
                                 ("upright", "upright"), ("yaw", "yaw"),
                                 ("ee_force", "ee_force"), ("rjl", "rjl"),
                                 ("rjv", "rjv"), ("obstacle_repulsion", "obstacle_repulsion"),
-                                ("wall_clearance", "wall_clearance"), ("control", "control"))}
+                                ("wall_clearance", "wall_clearance"),
+                                ("approach_height", "approach_height"), ("control", "control"))}
     if any(s <= 0 for s in scales.values()):
         raise ValueError(f"{path}: scales must be positive")
     return Weights(stages, scales, int(data.get("or_decay_steps", 800)))
@@ -148,6 +149,40 @@ class WallClearance:
         return r, dr_dpos, dr_dz
 
 
+@dataclass(frozen=True)
+class ApproachHeight:
+    """PRE-PACK's way in: the held object stays above the container's walls until it is over
+    the pre-pack pose, and only then goes down to it (whose carton is partly below the walls'
+    top). Without it the MPC's path cut the corner: a carton 2-3 cm off sideways came down
+    onto a wall's rim or a tall neighbour's side and rested there until the time ran out.
+
+    r = gate * max(0, floor - held z): `floor` is the held object's centre height with its
+    bottom `margin` above the walls' top; the gate grows from 0 to 1 between `inner` and
+    `outer` of x-y distance to the target."""
+
+    floor: float                # m, world height (the held object's centre)
+    inner: float = 0.005        # m, x-y distance to the target within which it may go lower
+    outer: float = 0.015        # m, x-y distance beyond which the whole depth counts
+
+    def residual_and_jacobian(self, held_pos: np.ndarray, target_xy: np.ndarray,
+                              jacobian: bool = True):
+        """r (T+1, 1) and d r / d held_pos (T+1, 1, 3) (None without `jacobian`)."""
+        offset = held_pos[:, :2] - np.asarray(target_xy, float)[:2]
+        distance = np.hypot(offset[:, 0], offset[:, 1])
+        span = self.outer - self.inner
+        gate = np.clip((distance - self.inner) / span, 0.0, 1.0)
+        depth = np.maximum(0.0, self.floor - held_pos[:, 2])
+        r = (gate * depth)[:, None]
+        if not jacobian:
+            return r, None
+        dr = np.zeros((held_pos.shape[0], 1, 3))
+        dr[:, 0, 2] = -gate * (depth > 0.0)
+        grading = (distance > self.inner) & (distance < self.outer)
+        unit = offset / np.maximum(distance, 1e-9)[:, None]
+        dr[:, 0, :2] = (depth * grading / span)[:, None] * unit
+        return r, dr
+
+
 @dataclass
 class TaskTarget:
     """What the cost asks for in the current stage."""
@@ -157,6 +192,7 @@ class TaskTarget:
     repulsed: tuple[int, ...] = ()     # indices (into the model's objects) of the list G
     or_steps_elapsed: int = 0          # MPC steps since INSERT began (for the OR decay)
     yaw_axis: np.ndarray | None = None  # (2,) wanted x axis of the held object in world xy
+    approach: bool = False             # PRE-PACK from above: the approach_height residual
 
 
 @dataclass
@@ -177,9 +213,11 @@ class TaskCost:
     """Residuals, weights and their Gauss-Newton derivatives for the packing task."""
 
     def __init__(self, weights: Weights, held_weight_in_tip_frame: np.ndarray, nx: int,
-                 object_offset: int = 7, walls: WallClearance | None = None):
+                 object_offset: int = 7, walls: WallClearance | None = None,
+                 approach: ApproachHeight | None = None):
         self.weights = weights
         self.walls = walls  # None: no wall_clearance residual (its weight is then ignored)
+        self.approach = approach  # None: no approach_height residual (likewise)
         self.tip_weight = np.asarray(held_weight_in_tip_frame, float)  # removed from ee_force
         self.nx = nx
         self.nq_r = nx // 2
@@ -210,15 +248,25 @@ class TaskCost:
         self._last_weights = (key, out)
         return out
 
+    def _approach(self, qt: TrajectoryQuantities, target: TaskTarget, jacobian: bool):
+        """approach_height's (r, d r / d held_pos), or None where it does not apply."""
+        if self.approach is None or not target.approach:
+            return None
+        return self.approach.residual_and_jacobian(qt.held_pos, target.target, jacobian)
+
     def residuals(self, quantities: TrajectoryQuantities, target: TaskTarget,
-                  wall_clearance: np.ndarray | None = None):
-        """Residual blocks as {name: (T+1, n)} (control: last row zero); wall_clearance: its
-        block if already evaluated (with its Jacobians)."""
+                  wall_clearance: np.ndarray | None = None,
+                  approach_height: np.ndarray | None = None):
+        """Residual blocks as {name: (T+1, n)} (control: last row zero); wall_clearance,
+        approach_height: their blocks if already evaluated (with their Jacobians)."""
         qt = quantities
         T = qt.controls.shape[0]
         if wall_clearance is None:
             wall_clearance = (self.walls.residual(qt.held_pos, qt.held_zaxis)
                               if self.walls is not None else np.zeros((T + 1, 4)))
+        if approach_height is None:
+            approach = self._approach(qt, target, jacobian=False)
+            approach_height = approach[0] if approach is not None else np.zeros((T + 1, 1))
         blocks = {
             "pos_x": qt.held_pos[:, 0:1] - target.target[0],
             "pos_y": qt.held_pos[:, 1:2] - target.target[1],
@@ -230,6 +278,7 @@ class TaskCost:
             "rjv": qt.qd,
             "control": np.vstack([qt.controls, np.zeros((1, 7))]),
             "wall_clearance": wall_clearance,
+            "approach_height": approach_height,
         }
         if target.repulsed:
             d = qt.objects_xy[:, list(target.repulsed), :] - target.target[:2]
@@ -258,19 +307,23 @@ class TaskCost:
         return r[:, None], grad
 
     def total(self, quantities: TrajectoryQuantities, target: TaskTarget) -> float:
-        T = quantities.controls.shape[0]
-        return self._sum(self.residuals(quantities, target), self._weights_over_time(target, T),
-                         target)
+        return sum(self.breakdown(quantities, target).values())
 
-    def _sum(self, blocks: dict[str, np.ndarray], weights: dict[str, np.ndarray],
-             target: TaskTarget) -> float:
-        cost = 0.0
+    def breakdown(self, quantities: TrajectoryQuantities, target: TaskTarget) -> dict[str, float]:
+        """The cost of each residual over the trajectory (what holds a stalled carton back)."""
+        T = quantities.controls.shape[0]
+        return self._costs(self.residuals(quantities, target),
+                           self._weights_over_time(target, T), target)
+
+    def _costs(self, blocks: dict[str, np.ndarray], weights: dict[str, np.ndarray],
+               target: TaskTarget) -> dict[str, float]:
+        costs = {}
         for name, r in blocks.items():
             w = weights[name]
             if name == "obstacle_repulsion" and target.repulsed:
                 w = np.repeat(w, r.shape[1], axis=1)
-            cost += 0.5 * float(np.sum(w * (r / self.weights.scales[name]) ** 2))
-        return cost
+            costs[name] = 0.5 * float(np.sum(w * (r / self.weights.scales[name]) ** 2))
+        return costs
 
     def total_and_derivatives(self, quantities: TrajectoryQuantities, target: TaskTarget,
                               sensor_jac_x: dict[str, np.ndarray],
@@ -285,7 +338,9 @@ class TaskCost:
         T = quantities.controls.shape[0]
         wall = (self.walls.residual_and_jacobians(quantities.held_pos, quantities.held_zaxis)
                 if self.walls is not None else None)
-        blocks = self.residuals(quantities, target, None if wall is None else wall[0])
+        approach = self._approach(quantities, target, jacobian=True)
+        blocks = self.residuals(quantities, target, None if wall is None else wall[0],
+                                None if approach is None else approach[0])
         weights = self._weights_over_time(target, T)
         scales = self.weights.scales
         rows_r, rows_jx, rows_ju, rows_w = [], [], [], []
@@ -314,6 +369,9 @@ class TaskCost:
             add("wall_clearance", r,
                 dr_dpos @ jp + dr_dz @ sensor_jac_x["held_zaxis"],
                 dr_dpos @ jpu + dr_dz @ sensor_jac_u["held_zaxis"], weights["wall_clearance"])
+        if approach is not None:
+            r, dr_dpos = approach
+            add("approach_height", r, dr_dpos @ jp, dr_dpos @ jpu, weights["approach_height"])
 
         r = np.concatenate(rows_r, axis=1)
         jx = np.concatenate(rows_jx, axis=1)
@@ -350,4 +408,4 @@ class TaskCost:
                 l_x[:, col:col + 2] += (w_s * r[:, k])[:, None] * j
                 l_xx[:, col:col + 2, col:col + 2] += w_s[:, None, None] * j[:, :, None] * \
                     j[:, None, :]
-        return self._sum(blocks, weights, target), (l_x, l_u, l_xx, l_uu, l_ux)
+        return sum(self._costs(blocks, weights, target).values()), (l_x, l_u, l_xx, l_uu, l_ux)

@@ -32,7 +32,14 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from packitin_mpc.costs import TaskCost, TaskTarget, TrajectoryQuantities, WallClearance, Weights
+from packitin_mpc.costs import (
+    ApproachHeight,
+    TaskCost,
+    TaskTarget,
+    TrajectoryQuantities,
+    WallClearance,
+    Weights,
+)
 from packitin_sim import panda
 from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 
@@ -59,6 +66,17 @@ def wall_clearance(world: World) -> WallClearance:
         housing_radius=panda.PUMP_HOUSING_RADIUS,
         housing_offset=0.5 * world.scene.object_to_pack_spec.height + panda.PUMP_NOZZLE_LENGTH,
         housing_length=panda.PUMP_HOUSING_LENGTH)
+
+
+APPROACH_MARGIN = 0.01  # m, the held object's bottom above the walls' top on its way in
+
+
+def approach_height(world: World) -> ApproachHeight:
+    """PRE-PACK's way in over this world's container walls, for its held object."""
+    container = world.scene.container
+    walls_top = float(container.container_to_world(np.array([0.0, 0.0, container.wall_height]))[2])
+    return ApproachHeight(floor=walls_top + 0.5 * world.scene.object_to_pack_spec.height
+                          + APPROACH_MARGIN)
 
 
 def add_yaw_sensor(world: World) -> None:
@@ -125,7 +143,7 @@ class ILQR:
         # At rest with the tool pointing down, the tip sensor reads the held object's weight
         # along the tool axis: remove it so EE FORCE penalises contact forces only.
         self.cost = TaskCost(weights, np.array([0.0, 0.0, -held_mass * 9.81]), self.nx,
-                             walls=wall_clearance(world))
+                             walls=wall_clearance(world), approach=approach_height(world))
         self.u_low, self.u_high = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1]
 
         # Knots every `interval` steps and at T; the last span interpolates towards the
@@ -253,6 +271,10 @@ class ILQR:
             if on_step is not None:
                 on_step(hi)
         self.S[-1] = self._terminal_sensors(self.X[-1])
+
+    def cost_breakdown(self, target: TaskTarget) -> dict[str, float]:
+        """Each residual's cost along the current trajectory."""
+        return self.cost.breakdown(self._quantities(self.X, self.S, self.U), target)
 
     def _quantities(self, X, S, U) -> TrajectoryQuantities:
         w = self.world

@@ -13,7 +13,9 @@ pack pose within retry_tolerance and inserts again (a carton that caught a neigh
 stayed on it until the time limit; more iterations per second of the MPC made that likelier).
 A retry back up at the pre-pack height that stops getting closer to the pre-pack pose (by
 stall_progress in stall_time) goes on within pre_pack_tolerance, the first PRE-PACK's: one
-stood 1.9 cm off for 14 s, joint 7's limit cost balancing the pull of the pose.
+stood 1.9 cm off for 14 s, joint 7's limit cost balancing the pull of the pose. The first
+PRE-PACK asks to come in from above the walls (TaskTarget.approach) until it, too, stops getting
+closer sideways.
 """
 
 from __future__ import annotations
@@ -25,6 +27,12 @@ import numpy as np
 from packitin_mpc.costs import TaskTarget
 
 PRE_PACK, INSERT, FINE_TUNE, DONE = "PRE_PACK", "INSERT", "FINE_TUNE", "DONE"
+
+
+# rad of joint 7 from its midpoint that a yaw turn should not go beyond: the MPC's joint-limit
+# cost (cosh) holds it short of 2 rad, and a carton that needed q7 = 2.0 stood 3.7 cm off its
+# pre-pack pose, leaning 8 degrees to make up the yaw, until the time ran out.
+Q7_TURN_LIMIT = 1.5
 
 
 @dataclass(frozen=True)
@@ -75,8 +83,13 @@ class PackingTask:
         self.stalls = 0         # ... of them this task's own
         self._lowest = np.inf  # the lowest held height of this INSERT ...
         self._stalled_steps = 0  # ... and the steps since it last got stall_progress lower
-        self._closest = np.inf  # a retry's closest x-y distance to the pre-pack pose ...
+        self._closest = np.inf  # a PRE-PACK's closest x-y distance to the pre-pack pose ...
         self._lining_up_steps = 0  # ... and the steps since it last got stall_progress closer
+        # The first PRE-PACK comes in from above the walls (the approach_height residual) until
+        # it stops getting closer sideways: then it may come down beside the pre-pack pose, as
+        # a retry that stopped getting closer goes on (the arm's joint-limit cost held one
+        # carton 1.8 cm beside it, above the walls).
+        self.approach = retries == 0
 
     @property
     def pre_pack_position(self) -> np.ndarray:
@@ -96,8 +109,8 @@ class PackingTask:
     def choose_yaw_axis(self, held_xaxis: np.ndarray, q7: float) -> None:
         """Aim for the goal's x axis or its opposite (the box looks the same), once: the
         smaller turn, unless it takes joint 7 (which turns the held object about the
-        downward tool axis, yaw = -q7 + const) within 0.9 rad of its limit. Deciding once
-        keeps a goal 90 degrees off from switching direction from cycle to cycle."""
+        downward tool axis, yaw = -q7 + const) beyond Q7_TURN_LIMIT of its midpoint. Deciding
+        once keeps a goal 90 degrees off from switching direction from cycle to cycle."""
         if self.yaw_axis is None or self._yaw_chosen:
             return
         self._yaw_chosen = True
@@ -105,7 +118,7 @@ class PackingTask:
         best = None
         for a in (self.yaw_axis, -self.yaw_axis):
             turn = float(np.arctan2(x[0] * a[1] - x[1] * a[0], x[0] * a[0] + x[1] * a[1]))
-            cost = abs(turn) + 2.0 * max(0.0, abs(q7 - turn) - 2.0)
+            cost = abs(turn) + 2.0 * max(0.0, abs(q7 - turn) - Q7_TURN_LIMIT)
             if best is None or cost < best[0]:
                 best = (cost, a)
         self.yaw_axis = best[1].copy()
@@ -127,15 +140,18 @@ class PackingTask:
         height_ok = offset[2] > -th.pre_pack_tolerance if retrying \
             else offset[2] < th.pre_pack_tolerance
         at_base = p[2] - self.pack_position[2] < th.base_tolerance and self.inside(p)
-        if self.stage == PRE_PACK and retrying:
-            if not height_ok:  # still on its way up: lining up has not begun
+        if self.stage == PRE_PACK and (retrying or self.approach):
+            if retrying and not height_ok:  # still on its way up: lining up has not begun
                 self._closest, self._lining_up_steps = np.inf, 0
             elif sideways < self._closest - th.stall_progress:
                 self._closest, self._lining_up_steps = sideways, 0
             else:
                 self._lining_up_steps += max(0, int(elapsed_steps))
             if self._lining_up_steps * self.timestep >= th.stall_time:
-                tolerance = th.pre_pack_tolerance  # no closer: the first PRE-PACK's will do
+                if retrying:
+                    tolerance = th.pre_pack_tolerance  # no closer: the first PRE-PACK's will do
+                else:
+                    self.approach = False
         if self.stage == PRE_PACK and retrying and at_base and sideways < th.pre_pack_tolerance:
             self.stage = FINE_TUNE  # the carton came loose on its way up and went down
         elif self.stage == PRE_PACK and sideways < tolerance \
@@ -163,7 +179,9 @@ class PackingTask:
 
     def target(self) -> TaskTarget:
         if self.stage == PRE_PACK:
-            return TaskTarget(PRE_PACK, self.pre_pack_position, yaw_axis=self.yaw_axis)
+            # The first way in comes from above the walls; a retry lifts among the objects.
+            return TaskTarget(PRE_PACK, self.pre_pack_position, yaw_axis=self.yaw_axis,
+                              approach=self.approach and self.retries == 0)
         if self.stage == INSERT:
             return TaskTarget(INSERT, self.pack_position, self.repulsed, self.insert_steps,
                               yaw_axis=self.yaw_axis)

@@ -65,6 +65,21 @@ def test_the_heading_chosen_keeps_joint_7_away_from_its_limit():
     assert task.yaw_axis[1] > 0.99
 
 
+def test_the_heading_chosen_keeps_joint_7_within_what_the_joint_limit_cost_allows():
+    """The shorter turn (70 degrees) would take q7 from HOME's 0.785 to 2.0 rad, where the
+    MPC's cosh joint-limit cost held a carton 3.7 cm off its pre-pack pose: the 110 degree
+    turn the other way, to q7 = -1.1, is chosen."""
+    yaw = -np.radians(69.8)
+    task = PackingTask(np.array([0.5, 0.085, 0.0625]), (),
+                       yaw_axis=np.array([np.cos(yaw), np.sin(yaw)]))
+    task.choose_yaw_axis(np.array([1.0, 0.0, 0.0]), q7=0.785)
+    assert np.allclose(task.yaw_axis, [-np.cos(yaw), -np.sin(yaw)])
+    near = PackingTask(np.array([0.5, 0.085, 0.0625]), (),
+                       yaw_axis=np.array([np.cos(-0.5), np.sin(-0.5)]))
+    near.choose_yaw_axis(np.array([1.0, 0.0, 0.0]), q7=0.785)  # to q7 = 1.3: the short turn
+    assert np.allclose(near.yaw_axis, [np.cos(-0.5), np.sin(-0.5)])
+
+
 def test_pre_pack_ends_only_at_the_pack_yaw():
     pack = np.array([0.55, 0.0, 0.0625])
     task = PackingTask(pack, (), yaw_axis=np.array([0.0, 1.0]))

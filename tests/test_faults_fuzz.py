@@ -22,6 +22,7 @@ from fault_injection import (
     fault_graph_fixture,
     make_pack_pose,
 )
+from planner_answers import uniform_samples
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -57,7 +58,7 @@ def reference_plan(g) -> PlanPlacement.Response:
     before and after a fault, whereas the best of 16 physics-informed samples can flip with a
     millimetre of creep in the scene."""
     informed = g.watch.plan(num_samples=16, settle_steps=16, seed=5)
-    assert informed.success and informed.samples_evaluated == 16, informed.message
+    assert informed.success and uniform_samples(informed) == 16, informed.message
     p = informed.pack_pose.pose.position
     assert abs(p.x - 0.55) < 0.12 and abs(p.y) < 0.14 and 0.0 < p.z < 0.2  # in the crate
     response = g.watch.plan(strategy=PlanPlacement.Request.STRATEGY_RANDOM, seed=5)
@@ -104,7 +105,7 @@ def test_a_few_hundred_malformed_plan_requests_are_all_answered(faults):
                 succeeded += 1
                 p = response.pack_pose.pose.position
                 assert all(math.isfinite(v) for v in (p.x, p.y, p.z)), request
-                assert response.samples_evaluated <= 24, request  # capped
+                assert uniform_samples(response) <= 24, request  # capped
     assert answered == len(requests) and 0 < succeeded < answered
     g.assert_all_alive()
     assert_same_plan(reference_plan(g), before)

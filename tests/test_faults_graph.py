@@ -26,6 +26,7 @@ from fault_injection import (
 )
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from planner_answers import uniform_samples
 from rosbags.rosbag2 import Reader
 from ruamel.yaml import YAML
 
@@ -262,7 +263,7 @@ def test_planner_killed_the_run_goes_on_and_a_restarted_planner_answers(g):
                                              + g.processes.log_text("planner")[-3000:])
         time.sleep(0.3)
     assert response.success, response.message
-    assert response.samples_evaluated == 16 and response.pack_pose.header.frame_id == "world"
+    assert uniform_samples(response) == 16 and response.pack_pose.header.frame_id == "world"
     p = response.pack_pose.pose.position
     assert abs(p.x - 0.55) < 0.12 and abs(p.y) < 0.14 and 0.0 < p.z < 0.2  # in the crate
     end_run(g, handle)

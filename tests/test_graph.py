@@ -5,6 +5,7 @@ import signal
 import time
 
 import graph
+from planner_answers import uniform_samples
 
 from packitin_msgs.srv import PlanPlacement
 
@@ -29,7 +30,7 @@ def test_the_graph_of_processes_comes_up_plans_and_stops_without_orphans(process
     client = client_node.create_client(PlanPlacement, "/plan_placement")
     response = process_graph.local.call(client, PlanPlacement.Request(num_samples=50), 60.0)
     assert response.success, response.message
-    assert response.samples_evaluated == 50
+    assert uniform_samples(response) == 50
     process_graph.processes.stop_all(timeout=10.0)
     deadline = time.monotonic() + 10
     while _process_groups_alive(pids) and time.monotonic() < deadline:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trial
+from planner_answers import uniform_samples
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -107,7 +108,7 @@ def test_plans_from_the_estimated_state_and_publishes_latched_markers(in_process
 
     response = client.call()  # "{}": the scene's object, S = 300, M = 30, physics informed
     assert response.success, response.message
-    assert response.samples_evaluated == 300
+    assert uniform_samples(response) == 300
     assert response.pack_pose.header.frame_id == "world"
     assert inside_container(response.pack_pose.pose)
     assert set(response.collision_objects) <= set(SCENE.object_names)
@@ -123,7 +124,7 @@ def test_plans_from_the_estimated_state_and_publishes_latched_markers(in_process
     assert client.markers.markers[0].action == Marker.DELETEALL
     candidates = markers[("candidates", 0)]
     assert candidates.type == Marker.SPHERE_LIST
-    assert len(candidates.points) == len(candidates.colors) == 300
+    assert len(candidates.points) == len(candidates.colors) == response.samples_evaluated
     greens = [c.g for c in candidates.colors]
     assert max(greens) == pytest.approx(1.0) and min(greens) == pytest.approx(0.0)  # by cost
     chosen = markers[("pack_pose", 0)]
@@ -190,7 +191,7 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
     # Absurd counts are capped, and the answer says so.
     capped = client.call(num_samples=4_000_000_000, settle_steps=10)
     assert capped.success, capped.message
-    assert capped.samples_evaluated == 40
+    assert uniform_samples(capped) == 40
     assert "num_samples 4000000000 capped to 40" in capped.message
     # Negative counts never reach the node: the fields are unsigned, and rclpy refuses them
     # on the client (when checking fields, or else when serialising the request).
@@ -228,7 +229,7 @@ def test_bad_input_is_answered_with_what_to_fix_and_the_node_keeps_serving(in_pr
     client.state = state_message(version=4)
     wait_until_planner_has(in_process_graph, planner, version=4)
     good = served(seed=3)
-    assert good.samples_evaluated == 10 and inside_container(good.pack_pose.pose)
+    assert uniform_samples(good) == 10 and inside_container(good.pack_pose.pose)
 
 
 def test_plans_from_ground_truth_when_configured(in_process_graph):
@@ -245,7 +246,7 @@ def test_plans_from_ground_truth_when_configured(in_process_graph):
     wait_until_planner_has(in_process_graph, planner, version=9)
     response = estimator.call(num_samples=20)
     assert response.success, response.message
-    assert response.samples_evaluated == 20
+    assert uniform_samples(response) == 20
 
 
 def test_geometry_from_a_scene_file_instead_of_the_topic(in_process_graph, tmp_path):
@@ -288,4 +289,4 @@ def test_the_console_script_runs_with_its_parameter_file(process_graph, tmp_path
         time.sleep(0.2)
     assert process.poll() is None, "the planner process died"
     assert response.success, response.message
-    assert response.samples_evaluated == 6 and inside_container(response.pack_pose.pose)
+    assert uniform_samples(response) == 6 and inside_container(response.pack_pose.pose)

@@ -73,6 +73,8 @@ from packitin_sim import panda
 from packitin_sim.catalogue import ObjectSpec, add_object
 from packitin_sim.scene import PlacedObject, Scene, build_scene_spec, object_aabb
 
+from .footprint import snug_spots
+
 STRATEGY_PHYSICS_INFORMED = "physics_informed"
 STRATEGY_RANDOM = "random"  # the paper's Uninformed Pose baseline
 STRATEGIES = (STRATEGY_PHYSICS_INFORMED, STRATEGY_RANDOM)
@@ -149,6 +151,13 @@ class PlannerSettings:
     descent_force: float = 10.0  # N
     descent_settle_steps: int = 10
     descent_tolerance: float = 0.003  # m
+    # Beyond the paper: when every descended sample stays up (rises beyond descent_tolerance),
+    # this many floor poses whose footprint overlaps the objects' floor shadows least
+    # (footprint.snug_spots: the gaps a few lattice points wide that uniform samples miss) are
+    # scored and brought down as well, and the answer is the cheapest of all the descended.
+    # Only then: as candidates from the start they won gaps against walls that the arm then
+    # approached onto a wall's rim. 0 = off.
+    fallback_candidates: int = 16
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.
@@ -158,10 +167,11 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         problems = []
         for name in ("num_samples", "settle_steps", "max_samples", "max_settle_steps",
-                     "presettle_steps", "descent_candidates", "descent_settle_steps"):
+                     "presettle_steps", "descent_candidates", "descent_settle_steps",
+                     "fallback_candidates"):
             value = getattr(self, name)
             low = 0 if name in ("presettle_steps", "descent_candidates",
-                                "descent_settle_steps") else 1
+                                "descent_settle_steps", "fallback_candidates") else 1
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 problems.append(f"{name} must be an integer >= {low}, got {value!r}")
         if len(self.weights) != 3 or not all(
@@ -224,7 +234,8 @@ class PlacementResult:
     displacement_cost: float
     lasting_penetrations: int
     descent_rise: float  # m the chosen sample stayed above the floor when brought down (nan: not)
-    descended: np.ndarray  # indices of the samples brought down (the descent_candidates cheapest)
+    descended: np.ndarray  # indices of the samples brought down (the descent_candidates
+    #                        cheapest, then any fallback_candidates)
     initial_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # placed objects, pre-settled
     settled_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # every object, after M steps
     num_samples: int
@@ -650,6 +661,14 @@ class PlacementPlanner:
             rises = self.descend(start_state, positions[probed], quats[probed])
             costs[probed] += self.settings.weights[2] * np.maximum(
                 0.0, rises - self.settings.descent_tolerance)
+            if self.settings.fallback_candidates and np.all(
+                    rises > self.settings.descent_tolerance):
+                before = len(costs)
+                evaluation, positions, quats, yaws, costs, probed, rises = self._snug_round(
+                    start_state, evaluation, positions, quats, yaws, costs, probed, rises,
+                    steps)
+                notes.append(f"every descent stayed up: {len(costs) - before} snug floor "
+                             f"poses scored and brought down too")
             if np.isfinite(costs[probed]).any():
                 # Among the probed only: the others' J is a lower bound of what they would cost.
                 pick = int(np.argmin(costs[probed]))
@@ -679,6 +698,30 @@ class PlacementPlanner:
             initial_poses=self.poses_in(start_state), settled_poses=settled_poses,
             num_samples=samples, settle_steps=steps, seed=int(seed),
             planning_time=time.perf_counter() - start, notes=notes)
+
+    def _snug_round(self, start_state, evaluation, positions, quats, yaws, costs, probed, rises,
+                    steps):
+        """Score and bring down the snug spots of the start state (fallback_candidates), and
+        append them to the candidates (evaluation, poses, costs with their rises, probed)."""
+        placed = [PlacedObject(name, tuple(map(float, pos)), tuple(map(float, quat)))
+                  for name, (pos, quat) in self.poses_in(start_state).items()]
+        xy, spot_yaws, _ = snug_spots(dataclasses.replace(self.scene, placed_objects=placed),
+                                      self._room, self.settings.fallback_candidates)
+        if not len(spot_yaws):
+            return evaluation, positions, quats, yaws, costs, probed, rises
+        spot_positions, spot_quats, spot_yaws = self._poses_at(xy, spot_yaws)
+        spots = self._evaluate(start_state, spot_positions, spot_quats, steps)
+        spot_rises = self.descend(start_state, spot_positions, spot_quats)
+        spot_costs = spots.costs + self.settings.weights[2] * np.maximum(
+            0.0, spot_rises - self.settings.descent_tolerance)
+        first = len(costs)
+        both = Evaluation(*(np.concatenate([getattr(evaluation, f.name), getattr(spots, f.name)])
+                            for f in dataclasses.fields(Evaluation)))
+        return (both, np.concatenate([positions, spot_positions]),
+                np.concatenate([quats, spot_quats]), np.concatenate([yaws, spot_yaws]),
+                np.concatenate([costs, spot_costs]),
+                np.concatenate([probed, first + np.arange(len(spot_costs))]),
+                np.concatenate([rises, spot_rises]))
 
     def _refine(self, start_state: np.ndarray, first: Evaluation, positions: np.ndarray,
                 quats: np.ndarray, yaws: np.ndarray, count: int, steps: int,

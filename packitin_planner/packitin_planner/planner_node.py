@@ -60,7 +60,7 @@ DEFAULT_FRAME = "world"
 _COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
                     "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw",
                     "tool_radius", "descent_candidates", "descent_speed", "descent_force",
-                    "descent_settle_steps", "descent_tolerance")
+                    "descent_settle_steps", "descent_tolerance", "fallback_candidates")
 
 
 class PlannerNode(Node):
@@ -117,6 +117,10 @@ class PlannerNode(Node):
                                    "come down from its start", low=0, high=1000),
             descent_tolerance=p("descent_tolerance", defaults.descent_tolerance, "m a descent "
                                 "may end above the floor at no cost", low=0.0, high=0.1),
+            fallback_candidates=p("fallback_candidates", defaults.fallback_candidates, "when "
+                                  "every descent stays up: how many snug floor poses (least "
+                                  "overlap with the objects' footprints) are scored and brought "
+                                  "down too (0 = off)", low=0, high=1000),
             threads=p("threads", defaults.threads, "rollout threads (pinned: results are "
                       "reproducible for a given count); 0 = the service thread", read_only=True,
                       low=0, high=256),
@@ -189,7 +193,8 @@ class PlannerNode(Node):
             descent_speed=float(values["descent_speed"]),
             descent_force=float(values["descent_force"]),
             descent_settle_steps=int(values["descent_settle_steps"]),
-            descent_tolerance=float(values["descent_tolerance"]))
+            descent_tolerance=float(values["descent_tolerance"]),
+            fallback_candidates=int(values["fallback_candidates"]))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         values = dict(self.params)

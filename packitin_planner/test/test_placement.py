@@ -65,7 +65,9 @@ def gap_planner():
 def full_planner():
     scene = hand_built_scene([*AROUND_THE_WALLS, CAN_IN_THE_GAP], "no_free_gap")
     assert not has_collision_free_placement(scene)  # certified: no placement anywhere
-    with PlacementPlanner(scene) as planner:
+    # Without the fallback, which every plan here would run (no probe reaches the floor): the
+    # tests of Algorithm 1 and the descent count S samples; the fallback has its own below.
+    with PlacementPlanner(scene, PlannerSettings(fallback_candidates=0)) as planner:
         yield planner
 
 
@@ -153,7 +155,7 @@ def test_the_chosen_cost_is_lower_than_the_median_random_pose(full_planner, full
 
 def test_the_same_seed_gives_the_same_answer(full_planner, full_plan):
     again = full_planner.plan(seed=0)
-    with PlacementPlanner(full_planner.scene) as fresh:
+    with PlacementPlanner(full_planner.scene, full_planner.settings) as fresh:
         fresh_answer = fresh.plan(seed=0)
     for other in (again, fresh_answer):
         np.testing.assert_array_equal(other.costs, full_plan.costs)
@@ -215,7 +217,7 @@ def test_another_catalogue_object_can_be_packed():
 
 
 def test_absurd_counts_are_capped_and_the_result_says_so(full_planner):
-    small = PlannerSettings(max_samples=8, max_settle_steps=5)
+    small = PlannerSettings(max_samples=8, max_settle_steps=5, fallback_candidates=0)
     with PlacementPlanner(full_planner.scene, small) as planner:
         result = planner.plan(num_samples=10**9, settle_steps=10**6)
     assert (result.samples_evaluated, result.settle_steps) == (8, 5)
@@ -271,6 +273,7 @@ def test_poses_of_other_objects_in_the_state_are_ignored(full_planner):
     (dict(descent_candidates=-1), "descent_candidates must be an integer >= 0"),
     (dict(descent_speed=0.0), "descent_speed must be finite and > 0"),
     (dict(descent_force=-1.0), "descent_force must be finite and >= 0"),
+    (dict(fallback_candidates=-1), "fallback_candidates must be an integer >= 0"),
 ])
 def test_bad_settings_fail_at_construction(settings, expected):
     with pytest.raises(ValueError, match=expected):
@@ -305,7 +308,7 @@ def test_the_refinement_round_samples_around_the_best_of_the_first(without_desce
 
 
 def test_without_refinement_all_samples_are_uniform(full_planner):
-    uniform = PlannerSettings(refine_fraction=0.0)
+    uniform = PlannerSettings(refine_fraction=0.0, fallback_candidates=0)
     with PlacementPlanner(full_planner.scene, uniform) as planner:
         result = planner.plan(seed=3, num_samples=30)
     positions, _, _ = planner.sample_poses(30, np.random.default_rng(3))
@@ -377,7 +380,8 @@ def test_a_carton_brought_down_onto_a_box_top_stays_on_it_and_beside_it_reaches_
 
 def test_the_descent_adds_w_z_times_the_rise_to_the_probed_samples_only(full_planner,
                                                                           full_plan):
-    with PlacementPlanner(full_planner.scene, PlannerSettings(descent_candidates=0)) as plain:
+    with PlacementPlanner(full_planner.scene, PlannerSettings(descent_candidates=0,
+                                                              fallback_candidates=0)) as plain:
         paper_j = plain.plan(seed=0)
     np.testing.assert_array_equal(paper_j.candidate_positions, full_plan.candidate_positions)
     assert paper_j.descended.size == 0 and math.isnan(paper_j.descent_rise)
@@ -393,6 +397,33 @@ def test_the_descent_adds_w_z_times_the_rise_to_the_probed_samples_only(full_pla
     expected[probed] += settings.weights[2] * np.maximum(0.0, rises - settings.descent_tolerance)
     np.testing.assert_allclose(full_plan.costs, expected, rtol=0, atol=1e-12)
     assert full_plan.descent_rise == rises[list(probed).index(full_plan.best_index)]
+
+
+def test_when_every_probe_stays_up_the_snug_spots_are_scored_and_brought_down(gap_planner):
+    """Twelve samples and two probes miss the free region (seed 4: both land on something);
+    the fallback's snug spots find it, and the answer reaches the floor there."""
+    scene = gap_planner.scene
+    few = dict(num_samples=12, descent_candidates=2)
+    with PlacementPlanner(scene, PlannerSettings(**few, fallback_candidates=0)) as plain:
+        missed = plain.plan(seed=4)
+    tolerance = gap_planner.settings.descent_tolerance
+    assert missed.descent_rise > 0.02 and len(missed.descended) == 2  # the premise
+    with PlacementPlanner(scene, PlannerSettings(**few, fallback_candidates=8)) as planner:
+        found = planner.plan(seed=4)
+    assert len(found.costs) == 12 + 8 and len(found.descended) == 2 + 8
+    np.testing.assert_array_equal(found.costs[:12], missed.costs)
+    assert found.best_index >= 12 and found.descent_rise < tolerance
+    (x_low, x_high), (y_low, y_high) = FREE_REGION
+    x, y, _ = container_frame(found.pack_pos)
+    assert x_low < x < x_high and y_low < y < y_high
+    assert found.collision_objects == []
+
+
+def test_no_fallback_while_a_probe_reaches_the_floor(gap_planner):
+    result = gap_planner.plan(seed=0)
+    assert result.descent_rise < gap_planner.settings.descent_tolerance
+    assert len(result.descended) == gap_planner.settings.descent_candidates
+    assert len(result.costs) == gap_planner.settings.num_samples
 
 
 def _quats_of(planner, result, indices):

@@ -12,6 +12,9 @@
 #   ee_force             force on the tool tip, held object's weight removed (N), 3 components
 #   rjl                  cosh(q - joint midpoint) - 1 per joint
 #   rjv                  joint velocity per joint (rad/s); a list gives per-joint weights
+#   velocity_limit       how far each joint's velocity is beyond 0.8 of the Panda's limit
+#                        (rad/s, a hinge; costs.VELOCITY_LIMIT_FRACTION); not in the paper
+#                        (optional, default 0): see below
 #   obstacle_repulsion   exp(-xy distance of each object in G to the target), weight decaying
 #                        linearly to 0 over or_decay_steps MPC steps from the start of INSERT
 #   wall_clearance       how far the tool's pump housing (both ends of its cylinder) is inside
@@ -31,6 +34,7 @@ scales:
   ee_force: 10.0
   rjl: 1.0
   rjv: 1.0
+  velocity_limit: 0.5
   obstacle_repulsion: 1.0
   wall_clearance: 0.001
   approach_height: 0.01
@@ -53,6 +57,14 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # - approach_height, added (weight 1 in PRE_PACK, the first PRE-PACK only; scale 1 cm): the
 #   pre-pack pose has the carton's bottom below the walls' top, and a carton that came down 2-3
 #   cm beside it rested on a wall's rim (or a tall neighbour) until the time ran out.
+# - velocity_limit, added (weight 1 in PRE_PACK, scale 0.5 rad/s): the first plans of a large
+#   yaw turn spun joint 7 at up to 7 rad/s (the Panda's limit is 2.61). With each plan reaching
+#   the robot 0.07-0.15 s after its state (the graph in real time on a loaded machine), the
+#   robot jumped that far into plans made for where it had been and the arm was thrown about
+#   (4x the velocity limits, torques at their limits, the carton 0.7 m off; the graph's fault
+#   tests with the planner's fallback answer of seed 4). At scale 0.25 the hinge was too stiff
+#   for one iteration a cycle (the same turn went unstable again at 0.1 s); in INSERT (weight 1
+#   there too) the ROS-free loop lost 3 more of seeds 0-22, so it is off in INSERT and FINE_TUNE.
 # Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
 # of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
 # graph the same 23 of seeds 0-39 (README, Benchmarks) at twice the mean EE force.
@@ -66,6 +78,7 @@ stages:
     ee_force: {w: 0.0, w_f: 0.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: 0.02, w_f: 1.0}
+    velocity_limit: {w: 1.0, w_f: 1.0}
     obstacle_repulsion: {w: 0.0, w_f: 0.0}
     wall_clearance: {w: 1.0, w_f: 1.0}
     approach_height: {w: 1.0, w_f: 1.0}
@@ -79,6 +92,7 @@ stages:
     ee_force: {w: 1.0, w_f: 1.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02], w_f: [0.15, 0.02, 0.15, 0.02, 0.02, 0.02, 0.02]}
+    velocity_limit: {w: 0.0, w_f: 0.0}
     obstacle_repulsion: {w: 1.0, w_f: 1.0}
     wall_clearance: {w: 1.0, w_f: 1.0}
     control: {w: 0.001, w_f: 0.0}
@@ -91,6 +105,7 @@ stages:
     ee_force: {w: 0.0, w_f: 0.0}
     rjl: {w: 0.01, w_f: 0.1}
     rjv: {w: 0.02, w_f: 1.0}
+    velocity_limit: {w: 0.0, w_f: 0.0}
     obstacle_repulsion: {w: 0.0, w_f: 0.0}
     wall_clearance: {w: 1.0, w_f: 1.0}
     control: {w: 0.001, w_f: 0.0}

@@ -19,11 +19,15 @@ from packitin_sim import panda
 
 STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
 RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "yaw", "ee_force", "rjl", "rjv",
-             "obstacle_repulsion", "wall_clearance", "approach_height", "control")
+             "velocity_limit", "obstacle_repulsion", "wall_clearance", "approach_height",
+             "control")
 # Residuals a weights file may leave out (weight 0): not in the paper's Table.
-OPTIONAL_RESIDUALS = ("yaw", "wall_clearance", "approach_height")
+OPTIONAL_RESIDUALS = ("yaw", "velocity_limit", "wall_clearance", "approach_height")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "config" / "weights.yaml"
 JOINT_MID = 0.5 * (panda.JOINT_LOWER + panda.JOINT_UPPER)
+# velocity_limit's free band: this fraction of the Panda's joint velocity limits. Below the
+# limits themselves, as the hardware's PD lags the plan and the MPC's model is not the robot.
+VELOCITY_LIMIT_FRACTION = 0.8
 
 
 @dataclass(frozen=True)
@@ -42,7 +46,7 @@ class Weights:
 
 
 def _components(name: str) -> int:
-    return {"ee_force": 3, "rjl": 7, "rjv": 7, "control": 7, "upright": 2,
+    return {"ee_force": 3, "rjl": 7, "rjv": 7, "velocity_limit": 7, "control": 7, "upright": 2,
             "wall_clearance": 4}.get(name, 1)
 
 
@@ -75,7 +79,8 @@ def load_weights(path: str | Path | None = None) -> Weights:
               for name, key in (("pos_x", "pos"), ("pos_y", "pos"), ("pos_z", "pos"),
                                 ("upright", "upright"), ("yaw", "yaw"),
                                 ("ee_force", "ee_force"), ("rjl", "rjl"),
-                                ("rjv", "rjv"), ("obstacle_repulsion", "obstacle_repulsion"),
+                                ("rjv", "rjv"), ("velocity_limit", "velocity_limit"),
+                                ("obstacle_repulsion", "obstacle_repulsion"),
                                 ("wall_clearance", "wall_clearance"),
                                 ("approach_height", "approach_height"), ("control", "control"))}
     if any(s <= 0 for s in scales.values()):
@@ -221,6 +226,7 @@ class TaskCost:
         self.tip_weight = np.asarray(held_weight_in_tip_frame, float)  # removed from ee_force
         self.nx = nx
         self.nq_r = nx // 2
+        self.speed_limits = VELOCITY_LIMIT_FRACTION * panda.VELOCITY_LIMITS  # rad/s
         self.object_offset = object_offset  # first reduced position index of object 0
         self._last_weights: tuple[tuple, dict[str, np.ndarray]] | None = None
 
@@ -276,6 +282,7 @@ class TaskCost:
             "ee_force": qt.tip_force - self.tip_weight,
             "rjl": np.cosh(qt.q - JOINT_MID) - 1.0,
             "rjv": qt.qd,
+            "velocity_limit": np.sign(qt.qd) * np.maximum(0.0, np.abs(qt.qd) - self.speed_limits),
             "control": np.vstack([qt.controls, np.zeros((1, 7))]),
             "wall_clearance": wall_clearance,
             "approach_height": approach_height,
@@ -390,7 +397,9 @@ class TaskCost:
         joints = np.arange(7)
         for name, columns, coefficient in (
                 ("rjl", joints, np.sinh(quantities.q - JOINT_MID)),
-                ("rjv", self.nq_r + joints, 1.0)):
+                ("rjv", self.nq_r + joints, 1.0),
+                ("velocity_limit", self.nq_r + joints,
+                 (np.abs(quantities.qd) > self.speed_limits).astype(float))):
             w_s = weights[name] / scales[name] ** 2
             l_x[:, columns] += w_s * blocks[name] * coefficient
             l_xx[:, columns, columns] += w_s * coefficient * coefficient

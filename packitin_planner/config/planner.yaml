@@ -32,8 +32,9 @@ planner:
     descent_tolerance: 0.003      # m
     # Beyond the paper: when every descent stays up, the 16 floor poses whose footprint overlaps
     # the objects' least (gaps a few millimetres wide that uniform samples miss) are scored and
-    # brought down too, and the answer is the cheapest of all brought down (0 = off).
-    fallback_candidates: 16
+    # brought down too, and the answer is the cheapest of all brought down (0 = off: the
+    # default while the MPC's PRE-PACK to one such answer goes unstable in the graph; README).
+    fallback_candidates: 0
     threads: 2                    # rollout threads, pinned (results reproducible per count)
     timestep: 0.006               # s, the planner's physics step (the MPC's)
     state_source: estimator       # estimator (/estimator/objects) | ground_truth (/ground_truth/objects)

@@ -156,8 +156,11 @@ class PlannerSettings:
     # (footprint.snug_spots: the gaps a few lattice points wide that uniform samples miss) are
     # scored and brought down as well, and the answer is the cheapest of all the descended.
     # Only then: as candidates from the start they won gaps against walls that the arm then
-    # approached onto a wall's rim. 0 = off.
-    fallback_candidates: int = 16
+    # approached onto a wall's rim. 0 = off, the default: the `ideal` table was measured with
+    # 16, but in the graph's fault tests the MPC, sent to such an answer (a 90-degree turn of
+    # the carton) with plans reaching the robot 60-130 ms late, threw the arm about in
+    # PRE-PACK (joint 7 swinging at 4-7 rad/s, past a joint limit).
+    fallback_candidates: int = 0
     threads: int = 2  # rollout threads; pinned so results do not depend on the machine
     # Requests above these are capped (and the result says so): a planner that is asked for a
     # billion samples should answer in seconds, not allocate gigabytes.

@@ -535,6 +535,16 @@ def test_goals_ending_differently_one_after_the_other_each_publish_their_outcome
 TOO_LOW = (0.5, -0.05, 0.01 + 0.015)
 
 
+def progress(statuses) -> str:
+    """Stage and distance to the pack pose once a second of execution, for failure messages."""
+    marks, next_mark = [], 0.0
+    for s in statuses:
+        if s.execution_time >= next_mark:
+            marks.append(f"{s.execution_time:.0f}s stage {s.stage} {s.distance_to_goal:.3f} m")
+            next_mark = np.floor(s.execution_time) + 1.0
+    return "; ".join(marks)
+
+
 def test_a_stalled_insert_gets_a_new_placement_from_the_planner(in_process_graph, tmp_path):
     """new_placements.max 1: without a planner the stalled goal keeps its pose and times out;
     with one, the MPC asks it after the stall, goes on to the new pose and succeeds there,
@@ -560,7 +570,12 @@ def test_a_stalled_insert_gets_a_new_placement_from_the_planner(in_process_graph
     count = len(client.statuses)
     response = client.result(client.send(TOO_LOW, time_limit=20.0), timeout=300.0)
     result = response.result
-    assert result.outcome == TaskStatus.OUTCOME_SUCCESS, result.message
+    # Once on CI this goal stayed in PRE-PACK after the new placement until the time limit (not
+    # seen again in 30 runs here, loaded or with the planner's answer up to 1.6 s late): the
+    # message says where the carton was each second, and which yaw the task aimed for.
+    assert result.outcome == TaskStatus.OUTCOME_SUCCESS, (
+        f"{result.message}; yaw axis {mpc.mpc.task.yaw_axis}; "
+        + progress(client.statuses[count:]))
     assert result.new_placements == 1
     new = np.array([getattr(result.pack_pose.pose.position, a) for a in "xyz"])
     assert result.pack_pose.header.frame_id == "world"

@@ -331,9 +331,9 @@ def test_an_mpc_cycle_of_500_ms_the_hardware_holds_the_plan_or_position(g):
     q_start = during[0][1]
     low, high = np.minimum(low, q_start), np.maximum(high, q_start)
     # rad of PD tracking error: a freeze in PRE-PACK's first swing once overshot the plans' range
-    # by 30.05 mrad on CI, and by 50.3 mrad (joint 7 turning near its velocity limit, kp 60) on
-    # another run; an arm that kept such a speed (2 rad/s) through the 0.5 s would end about
-    # 1 rad beyond them.
+    # by 30.05 mrad on CI, and by 50.3 mrad on another run (joint 7, kp 60, in PRE-PACK's turn);
+    # an arm that kept PRE-PACK's speeds (up to 2 rad/s) through the 0.5 s would end about 1 rad
+    # beyond them.
     tolerance = 0.1
     for stamp, q, _, _ in during:  # never beyond what the last plan (or the hold) says
         assert np.all(q > low - tolerance) and np.all(q < high + tolerance), (

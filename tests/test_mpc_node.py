@@ -571,7 +571,7 @@ def test_a_stalled_insert_gets_a_new_placement_from_the_planner(in_process_graph
     response = client.result(client.send(TOO_LOW, time_limit=20.0), timeout=300.0)
     result = response.result
     # Once on CI this goal stayed in PRE-PACK after the new placement until the time limit (not
-    # seen again in 30 runs here, loaded or with the planner's answer up to 1.6 s late): the
+    # seen again in 23 runs here, loaded or with the planner's answer up to 1.6 s late): the
     # message says where the carton was each second, and which yaw the task aimed for.
     assert result.outcome == TaskStatus.OUTCOME_SUCCESS, (
         f"{result.message}; yaw axis {mpc.mpc.task.yaw_axis}; "

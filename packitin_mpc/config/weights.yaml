@@ -27,6 +27,10 @@
 #                        in the paper (optional, default 0): see below
 #   control              joint torque (Nm): not in the paper; a small weight keeps the
 #                        iLQR's control Hessian well conditioned
+#
+# insert_retry_factors (not in the paper): after an INSERT stalled k times (it lifts back and
+# tries again, thresholds.max_retries), INSERT's weight of each listed residual is multiplied by
+# factor ** k; factors in [0, 1]. See below.
 scales:
   pos: 1.0
   upright: 1.0
@@ -68,6 +72,15 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
 # of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
 # graph the same 23 of seeds 0-39 (README, Benchmarks) at twice the mean EE force.
+# - insert_retry_factors ee_force 0, added: every failure of the ROS-free loop on the 100
+#   reachable scenes (`mpc_trials.py --scenes 100 --plan-seed scene --plan-from settled
+#   --free-space reachable`, 88 packed) had stalled its INSERT 3 times at 8-70 N of EE force,
+#   held back by that cost, and Uninformed Physics (no objects, so no force to pay) packed 6 of
+#   the graph's 12 failures with the same pack poses. On the 44 scenes with a retry, factor 1
+#   (the paper's weights on every try) packed 32, 0.1 packed 36, 0 packed 38 and lost none of
+#   the 32. A first INSERT is the paper's; only a goal that stalled pushes without the cost.
+insert_retry_factors:
+  ee_force: 0.0
 stages:
   PRE_PACK:
     pos_x: {w: 2.0, w_f: 100.0}

@@ -9,7 +9,7 @@ Jacobians of the dynamics derivatives; the others are analytic.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +43,8 @@ class Weights:
     stages: dict[str, StageWeights]
     scales: dict[str, float]
     or_decay_steps: int
+    # INSERT weights multiplied by factor ** k on the k-th retry (after k stalls): {residual: f}
+    insert_retry_factors: dict[str, float] = field(default_factory=dict)
 
 
 def _components(name: str) -> int:
@@ -85,7 +87,15 @@ def load_weights(path: str | Path | None = None) -> Weights:
                                 ("approach_height", "approach_height"), ("control", "control"))}
     if any(s <= 0 for s in scales.values()):
         raise ValueError(f"{path}: scales must be positive")
-    return Weights(stages, scales, int(data.get("or_decay_steps", 800)))
+    factors = data.get("insert_retry_factors") or {}
+    if not isinstance(factors, dict) or not set(factors) <= set(RESIDUALS):
+        raise ValueError(f"{path}: insert_retry_factors must map residual names to factors")
+    retry_factors = {}
+    for name, value in factors.items():
+        if not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+            raise ValueError(f"{path}: insert_retry_factors.{name} must be in [0, 1]")
+        retry_factors[name] = float(value)
+    return Weights(stages, scales, int(data.get("or_decay_steps", 800)), retry_factors)
 
 
 @dataclass(frozen=True)
@@ -198,6 +208,7 @@ class TaskTarget:
     or_steps_elapsed: int = 0          # MPC steps since INSERT began (for the OR decay)
     yaw_axis: np.ndarray | None = None  # (2,) wanted x axis of the held object in world xy
     approach: bool = False             # PRE-PACK from above: the approach_height residual
+    retries: int = 0                   # INSERTs of this goal that stalled before this one
 
 
 @dataclass
@@ -233,7 +244,8 @@ class TaskCost:
     def _weights_over_time(self, target: TaskTarget, T: int) -> dict[str, np.ndarray]:
         """{residual: (T+1, n)} for the target's stage (and OR decay), read-only: the last
         ones are kept, as an iteration asks for them once per candidate with the same target."""
-        key = (target.stage, T, target.or_steps_elapsed if target.repulsed else None)
+        retries = target.retries if target.stage == "INSERT" else 0
+        key = (target.stage, T, target.or_steps_elapsed if target.repulsed else None, retries)
         if self._last_weights is not None and self._last_weights[0] == key:
             return self._last_weights[1]
         stage = self.weights.stages[target.stage]
@@ -249,6 +261,9 @@ class TaskCost:
             steps = target.or_steps_elapsed + np.arange(T + 1)
             decay = np.maximum(0.0, 1.0 - steps / z)
             out["obstacle_repulsion"] = out["obstacle_repulsion"] * decay[:, None]
+        for name, factor in self.weights.insert_retry_factors.items():
+            if retries > 0:
+                out[name] = out[name] * factor ** retries
         for w in out.values():
             w.setflags(write=False)
         self._last_weights = (key, out)

@@ -184,5 +184,5 @@ class PackingTask:
                               approach=self.approach and self.retries == 0)
         if self.stage == INSERT:
             return TaskTarget(INSERT, self.pack_position, self.repulsed, self.insert_steps,
-                              yaw_axis=self.yaw_axis)
+                              yaw_axis=self.yaw_axis, retries=self.retries)
         return TaskTarget(FINE_TUNE, self.pack_position, yaw_axis=self.yaw_axis)

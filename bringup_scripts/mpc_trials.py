@@ -77,9 +77,10 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def mpc_options(overrides: list[str], threads: int) -> MPCOptions:
-    """MPCOptions with `name=value` / `thresholds.name=value` overrides."""
-    options = MPCOptions(threads=threads)
+def mpc_options(overrides: list[str], threads: int, held_mode: str = "rigid") -> MPCOptions:
+    """MPCOptions (holding as the emulator's pump does) with `name=value` /
+    `thresholds.name=value` overrides."""
+    options = MPCOptions(threads=threads, held_mode=held_mode)
     thresholds = options.thresholds
     for item in overrides:
         key, _, value = item.partition("=")
@@ -167,7 +168,7 @@ def run_scene(job: dict) -> dict:
         placement = planner.plan(poses, seed=plan_seed)
         pack, G = placement.pack_pos, list(placement.collision_objects)
         weights = load_weights(job["weights"]) if job["weights"] else None
-        mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"]), weights)
+        mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"], job["held_mode"]), weights)
 
         def set_goal(placement, retries=0):
             mpc.set_goal(placement.pack_pos, list(placement.collision_objects),

@@ -65,6 +65,9 @@ def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | Non
         overrides.setdefault("mpc", {})["new_placements.strategy"] = "random"
     for node, values in (extra or {}).items():
         overrides.setdefault(node, {}).update(values)
+    held_mode = overrides.get("hardware", {}).get("held_mode")
+    if held_mode is not None:  # the MPC is told how the emulated tool holds the object
+        overrides.setdefault("mpc", {}).setdefault("held_mode", held_mode)
     if lockstep:
         overrides.setdefault("hardware", {}).setdefault("mode", "lockstep")
         # One plan per lockstep_lead of sim time, from the state the hardware waits at: the

@@ -132,3 +132,14 @@ def test_bad_arguments_exit_with_one_line(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "unknown methods" in proc.stderr
+
+
+def test_the_mpc_is_told_how_each_profiles_tool_holds_the_object():
+    import trial
+    for profile, held in (("ideal", "rigid"), ("realistic", "suction")):
+        for method in trial.METHODS:
+            overrides = trial.graph_overrides(profile, method, lockstep=True)
+            assert overrides["hardware"]["held_mode"] == held
+            assert overrides["mpc"]["held_mode"] == held
+    chosen = trial.graph_overrides("ideal", "packitin", True, {"mpc": {"held_mode": "suction"}})
+    assert chosen["mpc"]["held_mode"] == "suction"  # an explicit choice stays

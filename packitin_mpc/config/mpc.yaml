@@ -9,6 +9,11 @@ mpc:
     threads: 2                     # derivative and rollout threads
     iterations_per_cycle: 1        # iLQR iterations per published trajectory
     uninformed_physics: false      # the Uninformed Physics baseline: no container objects
+    held_mode: suction             # how the tool holds the object (as the hardware's): suction
+                                   # can let go, so a stalled INSERT's retries keep INSERT's
+                                   # weights; rigid: they take weights.yaml's
+                                   # insert_retry_factors (the bringup scripts copy the
+                                   # hardware's held_mode here)
     object_state_topic: /estimator/objects  # or /ground_truth/objects (simulation only)
     min_state_advance: 0.0         # s of sim time the state must move on before the next
                                    # cycle, > 0 also waiting for object states of its time

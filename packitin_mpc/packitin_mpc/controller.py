@@ -9,6 +9,7 @@ solution, runs one iLQR iteration and returns the trajectory for the hardware's 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -23,6 +24,8 @@ from packitin_sim.emulator import PUMP_DETACHED
 from packitin_sim.scene import Scene
 from packitin_sim.world import World, nominal_options
 
+HELD_MODES = ("suction", "rigid")
+
 
 @dataclass
 class MPCOptions:
@@ -33,6 +36,10 @@ class MPCOptions:
     derivative_interval: int = 20
     threads: int = 2
     uninformed_physics: bool = False   # baseline: the container's objects removed from the model
+    # How the tool holds the object: "suction" (it lets go under a pull or a moment) or "rigid".
+    # Only a rigid hold takes the weights' insert_retry_factors: a retry pushing without the EE
+    # force cost made a suction cup let go (2 Nm about the tip) in 9 of 20 `realistic` trials.
+    held_mode: str = "suction"
     iterations_per_cycle: int = 1
     thresholds: StageThresholds = field(default_factory=StageThresholds)
     # "slide": the container's objects only translate in the model; "free": they also rotate
@@ -92,13 +99,18 @@ class PackingMPC:
     def __init__(self, scene: Scene, options: MPCOptions | None = None,
                  weights: Weights | None = None):
         options = options or MPCOptions()
+        if options.held_mode not in HELD_MODES:
+            raise ValueError(f"held_mode must be one of {HELD_MODES}, got {options.held_mode!r}")
         self.options = options
+        weights = weights or load_weights()
+        if options.held_mode != "rigid":
+            weights = dataclasses.replace(weights, insert_retry_factors={})
         self.world = World(scene, nominal_options(options.timestep,
                                                   not options.uninformed_physics,
                                                   task_sensors=True,
                                                   object_joints=options.object_joints,
                                                   contact_condim=options.contact_condim))
-        self.optimizer = ILQR(self.world, weights or load_weights(), options.horizon,
+        self.optimizer = ILQR(self.world, weights, options.horizon,
                               options.derivative_interval, options.threads)
         self.task: PackingTask | None = None
         self._steps_clock = StepClock(options.timestep)

@@ -62,7 +62,14 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from packitin_mpc import costs
-from packitin_mpc.controller import MeasuredState, MPCOptions, PackingMPC, Plan, plan_points
+from packitin_mpc.controller import (
+    HELD_MODES,
+    MeasuredState,
+    MPCOptions,
+    PackingMPC,
+    Plan,
+    plan_points,
+)
 from packitin_mpc.costs import load_weights
 from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, StageThresholds
 from packitin_msgs.action import PackObject
@@ -244,6 +251,10 @@ class MpcNode(Node):
             uninformed_physics=p("uninformed_physics", False, "the Uninformed Physics baseline: "
                                  "the container's objects are removed from the model and not "
                                  "tracked"),
+            held_mode=p("held_mode", "suction", "how the tool holds the object, as the "
+                        "hardware's held_mode: suction (it can let go, so a stalled INSERT's "
+                        "retries keep INSERT's weights) or rigid (they take the weights' "
+                        "insert_retry_factors)", choices=HELD_MODES),
             object_state_topic=p("object_state_topic", "/estimator/objects", "object states "
                                  "(ObjectStateArray): the estimator's, or /ground_truth/objects"),
             min_state_advance=p("min_state_advance", 0.0, "s of sim time the joint state "
@@ -318,7 +329,7 @@ class MpcNode(Node):
         self.options = MPCOptions(
             horizon=int(prm["horizon"]), timestep=float(prm["timestep"]),
             derivative_interval=int(prm["derivative_interval"]), threads=int(prm["threads"]),
-            uninformed_physics=bool(prm["uninformed_physics"]),
+            uninformed_physics=bool(prm["uninformed_physics"]), held_mode=prm["held_mode"],
             iterations_per_cycle=int(prm["iterations_per_cycle"]),
             thresholds=StageThresholds(
                 float(prm["clearance"]), float(prm["pre_pack_tolerance"]),

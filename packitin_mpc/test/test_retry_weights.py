@@ -1,9 +1,11 @@
 """INSERT's weights on a retry: a stalled INSERT lifts back and tries again, each time with the
-weights of insert_retry_factors multiplied by factor ** retries (pushing harder), and only then."""
+weights of insert_retry_factors multiplied by factor ** retries (pushing harder), and only then,
+and only when the tool holds the object rigidly."""
 
 import numpy as np
 import pytest
 
+from packitin_mpc.controller import MPCOptions, PackingMPC
 from packitin_mpc.costs import (
     DEFAULT_WEIGHTS,
     TaskCost,
@@ -12,6 +14,7 @@ from packitin_mpc.costs import (
     load_weights,
 )
 from packitin_mpc.task import INSERT, PackingTask, StageThresholds
+from packitin_sim.scene import upright_scene
 
 
 def pressing(force: float, n: int = 4) -> TrajectoryQuantities:
@@ -76,3 +79,14 @@ def test_the_task_tells_the_cost_how_many_inserts_stalled():
 
 def test_the_packaged_weights_push_harder_on_a_retry():
     assert 0.0 <= load_weights().insert_retry_factors["ee_force"] < 1.0
+
+
+def test_only_a_rigid_hold_pushes_without_the_force_cost_on_a_retry():
+    """A suction cup lets go under the moment such a push makes (2 Nm about the tip)."""
+    scene = upright_scene([])
+    rigid = PackingMPC(scene, MPCOptions(held_mode="rigid", threads=1))
+    suction = PackingMPC(scene, MPCOptions(threads=1))  # the default, as the hardware's
+    assert rigid.optimizer.cost.weights.insert_retry_factors == load_weights().insert_retry_factors
+    assert suction.optimizer.cost.weights.insert_retry_factors == {}
+    with pytest.raises(ValueError, match="held_mode"):
+        PackingMPC(scene, MPCOptions(held_mode="magnetic", threads=1))

@@ -38,7 +38,8 @@ class MPCOptions:
     uninformed_physics: bool = False   # baseline: the container's objects removed from the model
     # How the tool holds the object: "suction" (it lets go under a pull or a moment) or "rigid".
     # Only a rigid hold takes the weights' insert_retry_factors: a retry pushing without the EE
-    # force cost made a suction cup let go (2 Nm about the tip) in 9 of 20 `realistic` trials.
+    # force cost packed 8 of 20 `realistic` scenes, releasing 9 (2 Nm about the tip), against
+    # 11 and 5 with the force cost.
     held_mode: str = "suction"
     iterations_per_cycle: int = 1
     thresholds: StageThresholds = field(default_factory=StageThresholds)

@@ -78,7 +78,8 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 #   held back by that cost, and Uninformed Physics (no objects, so no force to pay) packed 6 of
 #   the graph's 12 failures with the same pack poses. On the 44 scenes with a retry, factor 1
 #   (the paper's weights on every try) packed 32, 0.1 packed 36, 0 packed 38 and lost none of
-#   the 32. A first INSERT is the paper's; only a goal that stalled pushes without the cost.
+#   the 32. A first INSERT is the paper's; only a goal that stalled pushes without the cost,
+#   and only with a rigid hold (the MPC's held_mode): a suction cup let go under it.
 insert_retry_factors:
   ee_force: 0.0
 stages:

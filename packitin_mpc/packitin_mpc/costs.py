@@ -261,8 +261,8 @@ class TaskCost:
             steps = target.or_steps_elapsed + np.arange(T + 1)
             decay = np.maximum(0.0, 1.0 - steps / z)
             out["obstacle_repulsion"] = out["obstacle_repulsion"] * decay[:, None]
-        for name, factor in self.weights.insert_retry_factors.items():
-            if retries > 0:
+        if retries > 0:
+            for name, factor in self.weights.insert_retry_factors.items():
                 out[name] = out[name] * factor ** retries
         for w in out.values():
             w.setflags(write=False)

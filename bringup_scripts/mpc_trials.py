@@ -77,7 +77,7 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def mpc_options(overrides: list[str], threads: int, held_mode: str = "rigid") -> MPCOptions:
+def mpc_options(overrides: list[str], threads: int, held_mode: str) -> MPCOptions:
     """MPCOptions (holding as the emulator's pump does) with `name=value` /
     `thresholds.name=value` overrides."""
     options = MPCOptions(threads=threads, held_mode=held_mode)
@@ -284,7 +284,7 @@ def main() -> None:
     if args.plan_seed != "scene" and not args.plan_seed.lstrip("-").isdigit():
         raise SystemExit(f"mpc_trials: --plan-seed must be an integer or 'scene', "
                          f"got {args.plan_seed!r}")
-    mpc_options(args.set, 1)  # bad overrides fail before any work
+    mpc_options(args.set, 1, args.held_mode)  # bad overrides fail before any work
     planner_settings(args.planner_set)
     threads = args.threads or max(1, 2 // args.jobs)
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,

@@ -251,10 +251,10 @@ class MpcNode(Node):
             uninformed_physics=p("uninformed_physics", False, "the Uninformed Physics baseline: "
                                  "the container's objects are removed from the model and not "
                                  "tracked"),
-            held_mode=p("held_mode", "suction", "how the tool holds the object, as the "
-                        "hardware's held_mode: suction (it can let go, so a stalled INSERT's "
-                        "retries keep INSERT's weights) or rigid (they take the weights' "
-                        "insert_retry_factors)", choices=HELD_MODES),
+            held_mode=p("held_mode", MPCOptions().held_mode, "how the tool holds the object, "
+                        "as the hardware's held_mode: suction (it can let go, so a stalled "
+                        "INSERT's retries keep INSERT's weights) or rigid (they take the "
+                        "weights' insert_retry_factors)", choices=HELD_MODES),
             object_state_topic=p("object_state_topic", "/estimator/objects", "object states "
                                  "(ObjectStateArray): the estimator's, or /ground_truth/objects"),
             min_state_advance=p("min_state_advance", 0.0, "s of sim time the joint state "

@@ -258,6 +258,7 @@ def summarise(results: list[dict], methods) -> dict:
         replaced = [r for r in rows if r.get("new_placements", 0) > 0]
         summary[method] = {"success": len(ok), "trials": len(rows), "failures": failures,
                            "metrics": metrics,
+                           "commits": sorted({r.get("commit", "unknown") for r in rows}),
                            # trials whose MPC replaced the pack pose after a stall, and of
                            # those the successes
                            "new_placements": {"trials": len(replaced), "success": sum(
@@ -271,6 +272,16 @@ def _cell(stats: dict, scale: float = 1.0, digits: int = 1) -> str:
     return f"{stats['mean'] * scale:.{digits}f} ± {stats['std'] * scale:.{digits}f}"
 
 
+def _trial_commits(summary: dict, config: dict) -> list[str]:
+    """A line naming the commits each method's trials ran at, when a resume kept trials of
+    other commits than the run's (none otherwise)."""
+    ran = {m: s.get("commits", []) for m, s in summary.items()}
+    if all(c in ([], [config.get("commit")]) for c in ran.values()):
+        return []
+    return ["Trials ran at: " + "; ".join(
+        f"{LABELS.get(m, m)} {', '.join(c)}" for m, c in ran.items() if c), ""]
+
+
 def results_markdown(summary: dict, config: dict) -> str:
     paper = PAPER_SIMULATION if config["profile"] == "ideal" else PAPER_HARDWARE
     source = ("Table II, simulation, 100 scenes" if config["profile"] == "ideal"
@@ -279,6 +290,7 @@ def results_markdown(summary: dict, config: dict) -> str:
              f"{config['seed']} (free space {config.get('free_space', 'reduced')}), "
              f"{config['mode']} mode", "",
              f"Command: `{config['command']}`, at commit {config.get('commit', 'unknown')}", "",
+             *_trial_commits(summary, config),
              "| Method | Success | Force Failure | Object Detached | Exec Time (s) | Dist (cm) "
              "| Force (N) |", "|---|---|---|---|---|---|---|"]
     for method, s in summary.items():

@@ -94,9 +94,10 @@ def test_a_resumed_benchmark_runs_only_the_trials_it_lacks(two_runs, tmp_path):
     out = tmp_path / "resumed"
     shutil.copytree(source, out, ignore=shutil.ignore_patterns("logs"))
     lines = (out / "trials.jsonl").read_text().splitlines()
-    kept = [json.loads(line) for line in lines[:4]]
+    kept = [{**json.loads(line), "commit": "0a1b2c3"} for line in lines[:4]]  # an older run
     # Two trials lost, the last line cut short by a kill.
-    (out / "trials.jsonl").write_text("\n".join(lines[:4]) + "\n" + lines[4][:40])
+    (out / "trials.jsonl").write_text("\n".join(json.dumps(k) for k in kept) + "\n"
+                                      + lines[4][:40])
     params = out.parent / "graph.yaml"
     params.write_text("planner:\n  num_samples: 30\n")
     proc = _benchmark(out, params, "--resume")
@@ -113,6 +114,13 @@ def test_a_resumed_benchmark_runs_only_the_trials_it_lacks(two_runs, tmp_path):
     rerun = [t for t in trials if (t["method"], t["seed"]) not in
              {(k["method"], k["seed"]) for k in kept}]
     assert len(rerun) == 2 and all(t["outcome"] == "timeout" and t["commit"] for t in rerun)
+    # The tables name the commits the kept trials ran at beside the run's own.
+    commit = results["config"]["commit"]
+    assert results["config"]["commits"] == sorted({"0a1b2c3", commit})
+    assert sum(("0a1b2c3" in s["commits"]) for s in results["methods"].values()) >= 1
+    ran_at = [ln for ln in (out / "results.md").read_text().splitlines()
+              if ln.startswith("Trials ran at: ")]
+    assert len(ran_at) == 1 and "0a1b2c3" in ran_at[0]
     assert len((out / "trials.jsonl").read_text().splitlines()) == 7  # 4 + the cut one + 2
 
     # Other settings in the same folder: refused, and the folder is left as it was.

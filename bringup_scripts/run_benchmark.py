@@ -25,7 +25,8 @@ line: the success count of each method.
 --resume keeps the finished trials of DIR/trials.jsonl (a run interrupted with Ctrl-C, or one
 too long for a sitting) and runs only the others: the same scenes, methods and settings, which
 DIR/run.json records and a resume must match. Trials that ended in an error are run again. Each
-trial records the commit it ran at; results.json lists them all under config.commits.
+trial records the commit it ran at; results.json lists them all under config.commits and
+each method's under methods.<name>.commits, which results.md names when they are not the run's.
 """
 
 from __future__ import annotations

@@ -276,11 +276,10 @@ def _cell(stats: dict, scale: float = 1.0, digits: int = 1) -> str:
 def _trial_commits(summary: dict, config: dict) -> list[str]:
     """A line naming the commits each method's trials ran at, when a resume kept trials of
     other commits than the run's (none otherwise)."""
-    ran = {m: s.get("commits", []) for m, s in summary.items()}
-    if all(c in ([], [config.get("commit")]) for c in ran.values()):
+    if all(s["commits"] == [config.get("commit")] for s in summary.values()):
         return []
     return ["Trials ran at: " + "; ".join(
-        f"{LABELS.get(m, m)} {', '.join(c)}" for m, c in ran.items() if c), ""]
+        f"{LABELS.get(m, m)} {', '.join(s['commits'])}" for m, s in summary.items()), ""]
 
 
 def results_markdown(summary: dict, config: dict) -> str:

@@ -12,7 +12,7 @@ line. Usage:
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
                 [--cycle 0.04] [--replans 1 [--replan-as-retry]]
                 [--plan-delay cycle|none] [--objects truth|estimator]
-                [--free-space reduced|reachable|none]
+                [--free-space reduced|reachable|none] [--blocked-cost 0.1]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
 cycle after its state): 0.04 s by default, as the graph's lockstep_lead; in real time on two
@@ -172,7 +172,8 @@ def run_scene(job: dict) -> dict:
 
         def set_goal(placement, retries=0):
             mpc.set_goal(placement.pack_pos, list(placement.collision_objects),
-                         None if job["no_yaw"] else placement.pack_quat, retries)
+                         None if job["no_yaw"] else placement.pack_quat, retries,
+                         blocked=0 < job["blocked_cost"] < placement.cost)
 
         set_goal(placement)
         trace = []
@@ -239,6 +240,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="MPC packing trials on generated scenes.")
     parser.add_argument("--seeds", default="", help="scene seeds, e.g. 0-3,7")
     parser.add_argument("--scenes", type=int, default=4, help="seeds 0..N-1 (without --seeds)")
+    parser.add_argument("--blocked-cost", type=float, default=0.1,
+                        help="a plan costing more (J) is a blocked goal: with a rigid hold, "
+                             "its retries' INSERTs plan without the container's objects (the "
+                             "MPC node's blocked_cost; 0 = never)")
     parser.add_argument("--plan-seed", default="0",
                         help="placement planner seed, or 'scene': the scene's seed (as "
                              "run_benchmark.py's trials plan)")
@@ -288,6 +293,7 @@ def main() -> None:
     planner_settings(args.planner_set)
     threads = args.threads or max(1, 2 // args.jobs)
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
+                 blocked_cost=args.blocked_cost,
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
@@ -334,7 +340,7 @@ def main() -> None:
                "goal_yaw": not args.no_yaw, "replans": args.replans,
                "replan_as_retry": args.replan_as_retry, "plan_delay": args.plan_delay,
                "objects": args.objects, "plan_seed": args.plan_seed, "plan_from": args.plan_from,
-               "free_space": args.free_space,
+               "free_space": args.free_space, "blocked_cost": args.blocked_cost,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

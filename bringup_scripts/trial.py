@@ -352,7 +352,8 @@ class TrialRunner:
         # is catching up (CATCHING_UP).
         goal = PackObject.Goal(pack_pose=plan.pack_pose,
                                collision_objects=list(plan.collision_objects),
-                               time_limit=float(time_limit), scene_id=scene.scene_id)
+                               time_limit=float(time_limit), scene_id=scene.scene_id,
+                               plan_cost=float(plan.cost))
         with self._lock:
             self._metrics = FailureMetrics(held=scene.object_to_pack.name,
                                            objects=[o.name for o in scene.objects])

@@ -112,11 +112,12 @@ class Client:
         return [t for t in self.trajectories if len(t.points) == 1]
 
     def send(self, position=PACK, time_limit: float = 0.0, scene_id: str = "",
-             collision_objects: tuple[str, ...] = ()):
+             collision_objects: tuple[str, ...] = (), plan_cost: float = 0.0):
         """Send a goal; returns its goal handle (accepted or not)."""
         assert self.action.wait_for_server(timeout_sec=20.0), "no /pack_object server"
         goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit),
-                               scene_id=scene_id, collision_objects=list(collision_objects))
+                               scene_id=scene_id, collision_objects=list(collision_objects),
+                               plan_cost=float(plan_cost))
         goal.pack_pose.header.frame_id = "world"
         p = goal.pack_pose.pose.position
         p.x, p.y, p.z = (float(v) for v in position)
@@ -182,6 +183,9 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
     graph.wait_for(lambda: client.last_status_says("the model is of 'one_can'"), 10.0,
                    "the rejection on /mpc/status")
     assert trial.is_catching_up(client.statuses[-1].message)
+    assert not client.send(plan_cost=math.nan).accepted
+    graph.wait_for(lambda: client.last_status_says("plan_cost must be >= 0"), 10.0,
+                   "the rejection on /mpc/status")
 
     handle = client.send(scene_id="one_can")
     assert handle.accepted
@@ -206,9 +210,9 @@ def test_a_free_space_goal_reaches_fine_tune_and_succeeds(in_process_graph, tmp_
 
     graph.wait_for(lambda: client.statuses[-1].outcome == TaskStatus.OUTCOME_SUCCESS, 5.0,
                    "the final status")
-    # The two rejections, before any goal.
-    assert [s.stage for s in client.statuses[:2]] == [TaskStatus.STAGE_IDLE] * 2
-    stages = [s.stage for s in client.statuses[2:] if s.outcome == TaskStatus.OUTCOME_RUNNING]
+    # The three rejections, before any goal.
+    assert [s.stage for s in client.statuses[:3]] == [TaskStatus.STAGE_IDLE] * 3
+    stages = [s.stage for s in client.statuses[3:] if s.outcome == TaskStatus.OUTCOME_RUNNING]
     assert stages[0] == TaskStatus.STAGE_PRE_PACK
     assert TaskStatus.STAGE_INSERT in stages and sorted(stages) == stages  # never back
     final = client.statuses[-1]

@@ -18,7 +18,7 @@ import numpy as np
 
 from packitin_mpc.costs import Weights, load_weights
 from packitin_mpc.ilqr import ILQR, IterationStats
-from packitin_mpc.task import DONE, FINE_TUNE, PackingTask, StageThresholds
+from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PackingTask, StageThresholds
 from packitin_sim import panda
 from packitin_sim.emulator import PUMP_DETACHED
 from packitin_sim.scene import Scene
@@ -106,22 +106,36 @@ class PackingMPC:
         weights = weights or load_weights()
         if options.held_mode != "rigid":
             weights = dataclasses.replace(weights, insert_retry_factors={})
-        self.world = World(scene, nominal_options(options.timestep,
-                                                  not options.uninformed_physics,
-                                                  task_sensors=True,
-                                                  object_joints=options.object_joints,
-                                                  contact_condim=options.contact_condim))
+        self.scene, self.weights = scene, weights
+        self.world = self._world(not options.uninformed_physics)
         self.optimizer = ILQR(self.world, weights, options.horizon,
                               options.derivative_interval, options.threads)
         self.task: PackingTask | None = None
         self._steps_clock = StepClock(options.timestep)
         self._data = mujoco.MjData(self.world.model)
+        # The model without the container's objects, for the INSERTs of a goal set `blocked`
+        # (built on first use): world, optimiser, data.
+        self._blind = None
+        self.blocked = False
+        self._blind_active = False  # whether the last cycle planned without the objects
+
+    def _world(self, include_objects: bool) -> World:
+        o = self.options
+        return World(self.scene, nominal_options(o.timestep, include_objects, task_sensors=True,
+                                                 object_joints=o.object_joints,
+                                                 contact_condim=o.contact_condim))
 
     def set_goal(self, pack_position: np.ndarray, collision_objects: list[str],
-                 pack_quat: np.ndarray | None = None, retries: int = 0) -> None:
+                 pack_quat: np.ndarray | None = None, retries: int = 0,
+                 blocked: bool = False) -> None:
         """A new packing goal: G by name; objects not in the model (Uninformed Physics) are
         ignored; pack_quat (wxyz), when given, is the yaw to pack at; retries > 0: it replaces
-        a goal that stalled so many times and starts as their retry (PackingTask). Raises
+        a goal that stalled so many times and starts as their retry (PackingTask). blocked:
+        the planner expects the object to stay up at this pose (no descent of its reached the
+        floor), so a retry's INSERT plans without the container's objects: the model that
+        predicts the stall would only stall again, and pushing down regardless is what is
+        left. Only with a rigid hold: that model predicts no end-effector force to keep low,
+        and a suction cup pushed so was force-stopped instead of timing out. Raises
         ValueError for a goal outside the container."""
         pack_position = np.asarray(pack_position, float)
         if pack_position.shape != (3,) or not np.all(np.isfinite(pack_position)):
@@ -150,11 +164,22 @@ class PackingMPC:
                                 yaw_axis, self.options.timestep, retries)
         self.optimizer.reset_controls()
         self._steps_clock.reset()
+        self.blocked = bool(blocked) and self.options.held_mode == "rigid"
+        self._blind_active = False
+
+    @property
+    def planning_blind(self) -> bool:
+        """Whether the last cycle planned without the container's objects (the INSERT of a
+        blocked goal's retry)."""
+        return self._blind_active
 
     def full_state(self, measured: MeasuredState) -> np.ndarray:
         """The nominal model's state from measurements (objects missing from them keep the
         scene's poses; the model has no objects in the Uninformed Physics baseline)."""
-        w, d = self.world, self._data
+        return self._full_state(measured, self.world, self.optimizer, self._data)
+
+    def _full_state(self, measured: MeasuredState, w: World, optimizer: ILQR,
+                    d: mujoco.MjData) -> np.ndarray:
         d.time = measured.time
         d.qpos[:] = w.home_qpos
         d.qvel[:] = 0.0
@@ -176,7 +201,7 @@ class PackingMPC:
                     rotation = np.zeros(9)
                     mujoco.mju_quat2Mat(rotation, np.asarray(measured.objects[name][1], float))
                     d.qvel[dadr + 3:dadr + 6] = rotation.reshape(3, 3).T @ velocity[:3]
-        return self.optimizer.full_state(d)
+        return optimizer.full_state(d)
 
     def held_position(self, x: np.ndarray) -> np.ndarray:
         d = self._data
@@ -194,12 +219,28 @@ class PackingMPC:
         held_xaxis = self._data.xmat[self.world.held_body].reshape(3, 3)[:, 0].copy()
         self.task.choose_yaw_axis(held_xaxis, float(measured.q[6]))
         stage = self.task.update(held, elapsed, held_xaxis)
-        self.optimizer.shift(elapsed)
+        target = self.task.target()
+        optimizer = self.optimizer
+        blind = self.blocked and self.task.retries > 0 and stage == INSERT \
+            and not self.options.uninformed_physics
+        if blind:
+            if self._blind is None:
+                world = self._world(False)
+                self._blind = (world, ILQR(world, self.weights, self.options.horizon,
+                                           self.options.derivative_interval,
+                                           self.options.threads), mujoco.MjData(world.model))
+            world, optimizer, data = self._blind
+            x0 = self._full_state(measured, world, optimizer, data)
+            target = dataclasses.replace(target, repulsed=())
+        if blind != self._blind_active:  # the other model takes over the controls planned
+            optimizer.U[:] = (self._blind[1] if self._blind_active else self.optimizer).U
+            self._blind_active = blind
+        optimizer.shift(elapsed)
         stats = None
         for _ in range(max(1, self.options.iterations_per_cycle)):
-            stats = self.optimizer.iterate(x0, self.task.target())
-        q, qd = self.optimizer.planned_arm()
-        efforts = np.vstack([self.optimizer.U, np.zeros((1, 7))])
+            stats = optimizer.iterate(x0, target)
+        q, qd = optimizer.planned_arm()
+        efforts = np.vstack([optimizer.U, np.zeros((1, 7))])
         times = np.arange(self.options.horizon + 1) * dt
         return Plan(measured.time, times, q, qd, efforts, stage, stats, held)
 

@@ -31,6 +31,11 @@ carries the pose it ended with (final_distance is measured to it) and how many t
 replaced. A refusal, no answer within new_placements.timeout or no planner at all keeps the
 goal's pose (a warning).
 
+Beyond the paper too, a goal whose plan_cost (the planner's J of its pose) is above
+blocked_cost is blocked: the planner expects the object to stay up there, the model that
+predicts it stalls, and with a rigid hold the INSERTs that retry after a stall plan without
+the container's objects (the Uninformed Physics model), pushing down regardless.
+
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is
 outside the container. A NaN, incomplete or stale state skips the cycle (throttled warning) and
@@ -301,6 +306,11 @@ class MpcNode(Node):
             max_retries=p("thresholds.max_retries", th.max_retries, "stalled INSERTs retried "
                           "from the pre-pack pose per goal; 0 = never (the paper)", low=0,
                           high=100),
+            blocked_cost=p("blocked_cost", 0.1, "a goal whose plan_cost is above it is blocked "
+                           "(the planner expects the object to stay up at its pose): with a "
+                           "rigid hold, the INSERTs that retry after a stall plan without the "
+                           "container's objects; 0 = never. 0.1 is what a pose whose descent "
+                           "stays 1 cm up costs (w_z = 10)", low=0.0, high=1e9),
             time_limit=p("time_limit", 20.0, "s of sim time for a goal whose time_limit is 0 "
                          "(the paper's 20 s)", low=0.01, high=1e6),
             continue_to_done=p("continue_to_done", False, "after FINE-TUNE is reached (success), "
@@ -524,6 +534,8 @@ class MpcNode(Node):
         if not math.isfinite(limit) or limit < 0:
             return self._reject(f"time_limit must be >= 0 s (0 = {self.params['time_limit']:g} "
                                 f"s), got {limit}")
+        if not math.isfinite(goal.plan_cost) or goal.plan_cost < 0:
+            return self._reject(f"plan_cost must be >= 0 (0 = not given), got {goal.plan_cost}")
         mpc = self.mpc
         if mpc is None:
             return self._reject("no scene yet (waiting for /scene)")
@@ -543,10 +555,11 @@ class MpcNode(Node):
             if self.mpc is not mpc:
                 return self._reject("the scene changed while the goal arrived: send it again")
             try:
-                mpc.set_goal(position, list(goal.collision_objects), orientation)
+                mpc.set_goal(position, list(goal.collision_objects), orientation,
+                             blocked=self._blocked(goal.plan_cost))
             except ValueError as error:
                 return self._reject(str(error))
-            task = mpc.task
+            task, blocked = mpc.task, mpc.blocked
         episode = Episode(goal, position, goal.pack_pose.pose, list(goal.collision_objects),
                           limit if limit > 0 else float(self.params["time_limit"]), task)
         with self._lock:
@@ -559,9 +572,15 @@ class MpcNode(Node):
         self.get_logger().info(
             f"goal accepted: pack at {np.round(position, 3).tolist()}, G = "
             f"{episode.collision_objects}, limit {episode.time_limit:g} s"
-            + (f" (not in the model, ignored: {unknown})" if unknown else ""))
+            + (f" (not in the model, ignored: {unknown})" if unknown else "")
+            + (f"; blocked (plan cost {goal.plan_cost:.3g}): retries insert without the "
+               f"objects" if blocked else ""))
         self._wake.set()
         return GoalResponse.ACCEPT
+
+    def _blocked(self, plan_cost: float) -> bool:
+        threshold = float(self.params["blocked_cost"])
+        return threshold > 0.0 and plan_cost > threshold
 
     def _on_cancel(self, goal_handle) -> CancelResponse:
         with self._lock:
@@ -873,7 +892,8 @@ class MpcNode(Node):
                     return  # the goal or the model went meanwhile
                 try:
                     position, orientation = pack_target(response.pack_pose.pose)
-                    mpc.set_goal(position, G, orientation)
+                    mpc.set_goal(position, G, orientation,
+                                 blocked=self._blocked(response.cost))
                 except ValueError as error:
                     problem = str(error)
                 else:

@@ -1,0 +1,58 @@
+"""A blocked goal (the planner expects the object to stay up at its pose): with a rigid hold,
+the INSERTs that retry after a stall plan without the container's objects; everything else
+plans with them."""
+
+import numpy as np
+import pytest
+
+from packitin_mpc.controller import MeasuredState, MPCOptions, PackingMPC
+from packitin_mpc.task import INSERT, PRE_PACK
+from packitin_sim.scene import load_catalogue, upright_scene
+
+PACK = np.array([0.55, 0.0, 0.0625])
+SCENE = upright_scene([(load_catalogue().get("tomato_can"), (0.55, 0.0))])
+
+
+def measured(mpc: PackingMPC) -> MeasuredState:
+    w = mpc.world
+    objects = {p.name: (np.array(p.pos), np.array(p.quat)) for p in SCENE.placed_objects}
+    return MeasuredState(0.0, w.home_qpos[w.arm_qpos].copy(), np.zeros(7), objects)
+
+
+def cycle(mpc: PackingMPC, stage: str, retries: int):
+    """One MPC cycle with the task put in `stage` after `retries` stalls."""
+    mpc.task.stage, mpc.task.retries = stage, retries
+    return mpc.plan(measured(mpc))
+
+
+def test_a_blocked_goals_retry_inserts_without_the_objects_and_lifts_with_them():
+    mpc = PackingMPC(SCENE, MPCOptions(held_mode="rigid", threads=1))
+    mpc.set_goal(PACK, ["tomato_can"], blocked=True)
+    assert mpc.blocked
+    assert cycle(mpc, INSERT, 0).stage == INSERT and not mpc.planning_blind  # the first INSERT
+    plan = cycle(mpc, INSERT, 1)
+    assert plan.stage == INSERT and mpc.planning_blind
+    assert np.all(np.isfinite(plan.positions)) and np.all(np.isfinite(plan.efforts))
+    blind_world = mpc._blind[0]
+    assert blind_world.object_names == [] and "tomato_can" in mpc.world.object_names
+    assert cycle(mpc, PRE_PACK, 1).stage == PRE_PACK and not mpc.planning_blind  # lifting back
+    mpc.set_goal(PACK, ["tomato_can"])  # a new goal, not blocked
+    assert cycle(mpc, INSERT, 1).stage == INSERT and not mpc.planning_blind
+
+
+@pytest.mark.parametrize("held_mode", ["suction", "rigid"])
+def test_only_a_rigid_hold_takes_a_blocked_goal_blind(held_mode):
+    """Without objects the model predicts no end-effector force to keep low: a suction cup
+    pushed so was force-stopped."""
+    mpc = PackingMPC(SCENE, MPCOptions(held_mode=held_mode, threads=1))
+    mpc.set_goal(PACK, ["tomato_can"], blocked=True)
+    assert mpc.blocked == (held_mode == "rigid")
+    cycle(mpc, INSERT, 1)
+    assert mpc.planning_blind == (held_mode == "rigid")
+
+
+def test_the_uninformed_physics_baseline_has_no_second_model():
+    mpc = PackingMPC(SCENE, MPCOptions(held_mode="rigid", threads=1, uninformed_physics=True))
+    mpc.set_goal(PACK, ["tomato_can"], blocked=True)
+    cycle(mpc, INSERT, 1)
+    assert not mpc.planning_blind and mpc._blind is None

@@ -43,7 +43,7 @@ def measure(scene, interval: int, cycles: int) -> dict:
     stats = []
     loop = ClosedLoop(emulator, mpc)
     loop.run(time_limit=cycles * loop.cycle, on_cycle=lambda plan, _: stats.append(plan.stats))
-    mpc.optimizer.close()
+    mpc.close()
     stats = stats[2:]  # the first cycles include allocation and warm-up
     return {"interval": interval, **summary(stats)}
 
@@ -68,7 +68,7 @@ def measure_packing(scene, interval: int, time_limit: float = 12.0) -> dict:
     stats = []
     result = ClosedLoop(emulator, mpc).run(time_limit=time_limit, stop_at_fine_tune=True,
                                            on_cycle=lambda plan, _: stats.append(plan.stats))
-    mpc.optimizer.close()
+    mpc.close()
     stats = stats[2:]
     contact = [s for s in stats if s.contact_knots > 0]
     free = [s for s in stats if s.contact_knots == 0]

@@ -207,7 +207,7 @@ def run_scene(job: dict) -> dict:
                           sensor=sensor)
         result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
         held = mpc.held_position(mpc.full_state(loop.measure()))
-        mpc.optimizer.close()
+        mpc.close()
     out = {"seed": seed, "outcome": result.outcome, "stage": result.stage,
            "time_to_base": None if result.reached_fine_tune_at is None
            else round(result.reached_fine_tune_at, 3),

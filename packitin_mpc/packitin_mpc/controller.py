@@ -167,6 +167,12 @@ class PackingMPC:
         self.blocked = bool(blocked) and self.options.held_mode == "rigid"
         self._blind_active = False
 
+    def close(self) -> None:
+        """Stop the optimisers' threads (the blind model's too, when it was built)."""
+        self.optimizer.close()
+        if self._blind is not None:
+            self._blind[1].close()
+
     @property
     def planning_blind(self) -> bool:
         """Whether the last cycle planned without the container's objects (the INSERT of a

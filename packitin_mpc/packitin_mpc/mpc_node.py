@@ -445,7 +445,7 @@ class MpcNode(Node):
                 episode = self._episode
             self._finish(episode, TaskStatus.OUTCOME_ABORTED,
                          f"the scene changed (now {scene.scene_id})")
-            old.optimizer.close()
+            old.close()
             del old
             release_freed_memory()
         self.get_logger().info(f"scene {scene.scene_id}: model with "
@@ -1007,7 +1007,7 @@ class MpcNode(Node):
             episode.done.set()
         with self._mpc_lock:
             if self.mpc is not None:
-                self.mpc.optimizer.close()
+                self.mpc.close()
         self.action_server.destroy()
         return super().destroy_node()
 

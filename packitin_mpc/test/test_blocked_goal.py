@@ -26,7 +26,7 @@ def cycle(mpc: PackingMPC, stage: str, retries: int):
 
 
 def test_a_blocked_goals_retry_inserts_without_the_objects_and_lifts_with_them():
-    mpc = PackingMPC(SCENE, MPCOptions(held_mode="rigid", threads=1))
+    mpc = PackingMPC(SCENE, MPCOptions(held_mode="rigid", threads=2))
     mpc.set_goal(PACK, ["tomato_can"], blocked=True)
     assert mpc.blocked
     assert cycle(mpc, INSERT, 0).stage == INSERT and not mpc.planning_blind  # the first INSERT
@@ -38,6 +38,8 @@ def test_a_blocked_goals_retry_inserts_without_the_objects_and_lifts_with_them()
     assert cycle(mpc, PRE_PACK, 1).stage == PRE_PACK and not mpc.planning_blind  # lifting back
     mpc.set_goal(PACK, ["tomato_can"])  # a new goal, not blocked
     assert cycle(mpc, INSERT, 1).stage == INSERT and not mpc.planning_blind
+    mpc.close()  # both optimisers' threads
+    assert mpc.optimizer._pool._shutdown and mpc._blind[1]._pool._shutdown
 
 
 @pytest.mark.parametrize("held_mode", ["suction", "rigid"])
@@ -49,6 +51,7 @@ def test_only_a_rigid_hold_takes_a_blocked_goal_blind(held_mode):
     assert mpc.blocked == (held_mode == "rigid")
     cycle(mpc, INSERT, 1)
     assert mpc.planning_blind == (held_mode == "rigid")
+    mpc.close()
 
 
 def test_the_uninformed_physics_baseline_has_no_second_model():
@@ -56,3 +59,4 @@ def test_the_uninformed_physics_baseline_has_no_second_model():
     mpc.set_goal(PACK, ["tomato_can"], blocked=True)
     cycle(mpc, INSERT, 1)
     assert not mpc.planning_blind and mpc._blind is None
+    mpc.close()

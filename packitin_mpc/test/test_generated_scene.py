@@ -25,7 +25,7 @@ def test_a_generated_scene_reaches_the_base_through_contact():
     mpc.set_goal(PACK, G, PACK_QUAT)
     loop = ClosedLoop(emulator, mpc)
     result = loop.run(time_limit=20.0, stop_at_fine_tune=True)
-    mpc.optimizer.close()
+    mpc.close()
     assert result.outcome == "success", result
     # The base is reached where the pushed objects leave room, not at the planned x-y exactly
     # (the paper's INSERT): 3.0 cm here; the paper's own means are 2.0 cm in simulation and

@@ -333,19 +333,20 @@ def test_malformed_messages_on_every_subscribed_topic_leave_every_node_up(faults
 def malformed_goals() -> list[tuple[str, object]]:
     from packitin_msgs.action import PackObject
 
-    def goal(x=0.55, y=0.0, z=0.0625, frame="world", limit=1.0, names=(), quat=None):
+    def goal(x=0.55, y=0.0, z=0.0625, frame="world", limit=1.0, names=(), quat=None, cost=0.0):
         pose = make_pack_pose(x, y, z)
         pose.header.frame_id = frame
         if quat is not None:
             o = pose.pose.orientation
             o.w, o.x, o.y, o.z = quat
         return PackObject.Goal(pack_pose=pose, collision_objects=list(names),
-                               time_limit=float(limit))
+                               time_limit=float(limit), plan_cost=float(cost))
 
     return [("nan", goal(x=math.nan)), ("inf", goal(z=math.inf)), ("map frame", goal(
         frame="map")), ("outside", goal(x=2.0)), ("below floor", goal(z=-1.0)),
         ("negative limit", goal(limit=-1.0)), ("nan limit", goal(limit=math.nan)),
-        ("inf limit", goal(limit=math.inf)), ("nan quat", goal(quat=(math.nan, 0, 0, 0))),
+        ("inf limit", goal(limit=math.inf)), ("nan plan cost", goal(cost=math.nan)),
+        ("negative plan cost", goal(cost=-1.0)), ("nan quat", goal(quat=(math.nan, 0, 0, 0))),
         ("zero quat", goal(quat=(0.0, 0.0, 0.0, 0.0))), ("unknown G", goal(names=["ghost"])),
         ("huge G", goal(names=[f"o{i}" for i in range(5000)])), ("empty frame", goal(frame=""))]
 
@@ -365,7 +366,7 @@ def test_malformed_pack_goals_are_all_answered_and_a_valid_one_runs(faults):
             assert w.result(handle, 60.0).status in GOAL_DONE
     print(f"accepted: {[k for k, v in answers.items() if v]}")
     for what in ("nan", "inf", "map frame", "outside", "below floor", "negative limit",
-                 "nan limit"):
+                 "nan limit", "nan plan cost", "negative plan cost"):
         assert not answers[what], what
     g.assert_all_alive()
     t0 = w.sim_time

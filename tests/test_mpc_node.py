@@ -490,6 +490,21 @@ def test_uninformed_physics_plans_without_objects_or_their_states(in_process_gra
     assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
 
 
+def test_a_goal_costing_more_than_blocked_cost_is_blocked_with_a_rigid_hold(in_process_graph,
+                                                                            tmp_path):
+    graph = in_process_graph
+    start_hardware(graph, tmp_path)
+    mpc = start_mpc(graph, held_mode="rigid", blocked_cost=0.5)
+    client = Client(graph)
+    wait_ready(graph, mpc)
+    for plan_cost, blocked in ((0.4, False), (0.6, True), (0.0, False)):
+        handle = client.send(plan_cost=plan_cost)
+        assert handle.accepted
+        assert mpc.mpc.blocked == blocked, plan_cost
+        handle.cancel_goal_async()
+        assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
+
+
 MPC_EXE = str(Path(sys.executable).parent / "packitin_mpc")
 MPC_YAML = str(Path(__file__).resolve().parent.parent / "packitin_mpc/config/mpc.yaml")
 

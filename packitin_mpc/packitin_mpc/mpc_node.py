@@ -32,9 +32,9 @@ replaced. A refusal, no answer within new_placements.timeout or no planner at al
 goal's pose (a warning).
 
 Beyond the paper too, a goal whose plan_cost (the planner's J of its pose) is above
-blocked_cost is blocked: the planner expects the object to stay up there, the model that
-predicts it stalls, and with a rigid hold the INSERTs that retry after a stall plan without
-the container's objects (the Uninformed Physics model), pushing down regardless.
+blocked_cost is blocked: the planner expects the object to stay up there, as the model with
+the container's objects does, so with a rigid hold the INSERTs that retry after a stall plan
+without them (the Uninformed Physics model) and push down regardless.
 
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is

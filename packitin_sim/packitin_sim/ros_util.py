@@ -278,6 +278,8 @@ class LatchedSubscription:
         self.retry_period = float(retry_period)
         self.received = False
         self.resubscriptions = 0  # readers made again because nothing had arrived
+        # A node already being spun can deliver the latched sample before the timer exists.
+        self._timer = None
         self.subscription = self._subscribe()
         self._timer = node.create_timer(self.retry_period, self._retry,
                                         callback_group=callback_group,
@@ -290,7 +292,8 @@ class LatchedSubscription:
     def _on_message(self, msg) -> None:
         if not self.received:
             self.received = True
-            self._timer.cancel()
+            if self._timer is not None:  # else _retry cancels it on its first call
+                self._timer.cancel()
         self._callback(msg)
 
     def _retry(self) -> None:

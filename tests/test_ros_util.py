@@ -45,6 +45,30 @@ def test_a_sample_latched_before_the_subscription_arrives_without_a_resubscripti
     assert [m.data for m in received] == ["already there"] and sub.resubscriptions == 0
 
 
+def test_a_sample_delivered_before_the_retry_timer_exists_is_taken(in_process_graph):
+    """A node already being spun can get the latched sample between the subscription's
+    creation and the retry timer's (once in a loaded CI run: the executor thread died)."""
+    graph = in_process_graph
+    publisher = graph.create_node("early_publisher").create_publisher(String, TOPIC, LATCHED)
+    publisher.publish(String(data="already there"))
+    node = graph.create_node("late_subscriber")
+    received = []
+    create_timer = node.create_timer
+
+    def timer_after_the_sample(*args, **kwargs):
+        deadline = time.monotonic() + 20.0
+        while not received and graph.spin_error is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return create_timer(*args, **kwargs)
+
+    node.create_timer = timer_after_the_sample
+    sub = LatchedSubscription(node, String, TOPIC, received.append, retry_period=0.2)
+    graph.wait_for(lambda: received, 20.0, "the latched message")
+    time.sleep(0.6)  # the retry timer's first calls cancel it
+    assert graph.spin_error is None, graph.spin_error
+    assert [m.data for m in received] == ["already there"] and sub.resubscriptions == 0
+
+
 # A node built by run_node that takes a flood of joint states, and the flood's publisher.
 _FLOODED_NODE = """
 from rclpy.node import Node

@@ -52,7 +52,7 @@ import numpy as np  # noqa: E402
 from trial import TrialRunner  # noqa: E402  (ROS-free to import)
 
 from packitin_estimator.physics_estimator import PhysicsEstimator  # noqa: E402
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
+from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC, is_blocked  # noqa: E402
 from packitin_mpc.costs import load_weights  # noqa: E402
 from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate  # noqa: E402
@@ -173,7 +173,7 @@ def run_scene(job: dict) -> dict:
         def set_goal(placement, retries=0):
             mpc.set_goal(placement.pack_pos, list(placement.collision_objects),
                          None if job["no_yaw"] else placement.pack_quat, retries,
-                         blocked=0 < job["blocked_cost"] < placement.cost)
+                         blocked=is_blocked(placement.cost, job["blocked_cost"]))
 
         set_goal(placement)
         trace = []

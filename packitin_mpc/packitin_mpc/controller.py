@@ -53,6 +53,12 @@ class MPCOptions:
     contact_condim: int = 3
 
 
+def is_blocked(plan_cost: float, blocked_cost: float) -> bool:
+    """Whether a goal of this plan cost is blocked (set_goal's `blocked`): its cost above
+    blocked_cost, when that is > 0 (0 = never)."""
+    return blocked_cost > 0.0 and plan_cost > blocked_cost
+
+
 @dataclass
 class MeasuredState:
     time: float                        # s

@@ -73,6 +73,7 @@ from packitin_mpc.controller import (
     MPCOptions,
     PackingMPC,
     Plan,
+    is_blocked,
     plan_points,
 )
 from packitin_mpc.costs import load_weights
@@ -579,8 +580,7 @@ class MpcNode(Node):
         return GoalResponse.ACCEPT
 
     def _blocked(self, plan_cost: float) -> bool:
-        threshold = float(self.params["blocked_cost"])
-        return threshold > 0.0 and plan_cost > threshold
+        return is_blocked(plan_cost, float(self.params["blocked_cost"]))
 
     def _on_cancel(self, goal_handle) -> CancelResponse:
         with self._lock:

@@ -558,7 +558,9 @@ class GeneratorSettings:
     #   its centre at least tool_radius from every wall. The pump housing is wider than the
     #   carton (40 mm radius against 31.5 mm) and reaches below the walls' top, so a carton
     #   can not go flush against a wall; a "reduced" scene whose only fitting places are there
-    #   asks for a push from above as "none" does (the benchmark's default kind).
+    #   asks for a push from above as "none" does;
+    # - "any": the first settled fill, whatever room it leaves (the paper's "100 random
+    #   scenes"; the benchmark's default kind). free_place_flags says which room it has.
     free_space: str = "reduced"
     free_clearance: float = 0.01  # m
     tool_radius: float = TOOL_CLEARANCE_RADIUS  # m, the planner's tool_radius
@@ -573,7 +575,7 @@ class GeneratorSettings:
             raise ValueError(f"tool_radius must be >= 0 m, got {self.tool_radius!r}")
 
 
-FREE_SPACE_MODES = ("reduced", "reachable", "none")
+FREE_SPACE_MODES = ("reduced", "reachable", "none", "any")
 
 
 class SceneGenerationError(RuntimeError):
@@ -650,6 +652,8 @@ def generate_scene(
 
 def _free_space_rejection(scene: Scene, settings: GeneratorSettings) -> str | None:
     grid, yaws = settings.placement_grid, settings.placement_yaws
+    if settings.free_space == "any":
+        return None
     if settings.free_space == "none":
         return "free placement" if has_collision_free_placement(scene, grid, yaws) else None
     if not has_collision_free_placement(scene, grid, yaws, certify=False):
@@ -661,6 +665,18 @@ def _free_space_rejection(scene: Scene, settings: GeneratorSettings) -> str | No
                                     clearance=settings.free_clearance):
         return "roomy"
     return None
+
+
+def free_place_flags(scene: Scene, settings: GeneratorSettings | None = None) -> dict[str, bool]:
+    """What room the object to pack finds in `scene`, on the generator's placement lattice:
+    collision_free, an upright placement on the floor touching nothing exists; reachable, one
+    whose centre is also tool_radius from every wall, where the tool can set it down."""
+    settings = settings or GeneratorSettings()
+    grid, yaws = settings.placement_grid, settings.placement_yaws
+    collision_free = has_collision_free_placement(scene, grid, yaws, certify=False)
+    reachable = collision_free and has_collision_free_placement(
+        scene, grid, yaws, certify=False, tool_radius=settings.tool_radius)
+    return {"collision_free": bool(collision_free), "reachable": bool(reachable)}
 
 
 def _parking_poses(container: Container, objects: Sequence[ObjectSpec]) -> list[PlacedObject]:

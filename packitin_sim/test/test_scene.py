@@ -18,6 +18,7 @@ from packitin_sim.scene import (
     Scene,
     build_scene_spec,
     find_collision_free_placement,
+    free_place_flags,
     generate_scene,
     has_collision_free_placement,
     object_poses,
@@ -366,6 +367,31 @@ def test_reachable_scenes_have_a_free_placement_the_tool_reaches(catalogue):
     assert has_collision_free_placement(scene, certify=False, tool_radius=settings.tool_radius)
     assert not has_collision_free_placement(scene, certify=False,
                                             clearance=settings.free_clearance)
+
+
+FREE_SPACE_REASONS = {"free placement", "no free placement", "no reachable free placement", "roomy"}
+
+
+def test_any_keeps_each_seeds_first_settled_fill(catalogue, scenes):
+    for seed in SEEDS:
+        scene = generate_scene(seed, catalogue, settings=GeneratorSettings(free_space="any"))
+        assert scene.info["free_space"] == "any"
+        # Only physics (not at rest, not inside) rejects a fill: none for the room it leaves.
+        assert not set(scene.info["rejected_attempts"]) & FREE_SPACE_REASONS, scene.info
+        assert scene.info["attempt"] == sum(scene.info["rejected_attempts"].values())
+        # The same fill as the first attempt of a filtered kind that settled, when that
+        # attempt was accepted by the filter too.
+        reduced = scenes[seed]
+        assert scene.info["attempt"] <= reduced.info["attempt"]
+        if scene.info["attempt"] == reduced.info["attempt"]:
+            assert scene.placed_objects == reduced.placed_objects
+
+
+def test_free_place_flags_say_what_room_a_scene_leaves(catalogue):
+    full = generate_scene(SEEDS[0], catalogue, settings=GeneratorSettings(free_space="none"))
+    assert free_place_flags(full) == {"collision_free": False, "reachable": False}
+    snug = generate_scene(SEEDS[0], catalogue, settings=GeneratorSettings(free_space="reachable"))
+    assert free_place_flags(snug) == {"collision_free": True, "reachable": True}
 
 
 def test_objects_above_the_carton_height_do_not_block(catalogue):

@@ -4,11 +4,14 @@
     run_benchmark.py [--scenes 100] [--seed 0] [--methods packitin uninformed_physics
                      uninformed_pose] [--profile ideal|realistic|realistic_occluded]
                      [--workers 1] [--out DIR]
-                     [--bags] [--free-space reachable|reduced|none] [--mode lockstep|realtime]
+                     [--bags] [--free-space any|reachable|reduced|none] [--mode lockstep|realtime]
                      [--time-limit 20] [--params YAML]
 
 The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
 skipped) and saved into DIR/scenes_<free space>, so every method packs exactly the same scenes.
+Each scene's free place (whether the carton fits upright anywhere without touching, and where
+the tool can set it down: packitin_sim.scene.free_place_flags) goes into its trials' results,
+and results.md splits each method's success by it.
 Each worker runs the whole graph as processes in a ROS domain of its own, one graph per method
 (the Uninformed Physics MPC is chosen at start-up), and resets the hardware to each of its
 scenes in turn; trial i goes to worker i mod --workers, in a fixed order, so that a seed and a
@@ -80,7 +83,7 @@ class Trial:
 
 
 def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True,
-                free_space: str = "reachable") -> list:
+                free_space: str = "any") -> list:
     """(seed, file) of the first `count` seeds from first_seed whose scenes can be made, with
     the generator's free_space setting (packitin_sim.scene.GeneratorSettings)."""
     from tqdm import tqdm
@@ -106,6 +109,41 @@ def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True
                 pass
             seed += 1
     return scenes
+
+
+FREE_PLACE_FILE = "free_place.json"
+
+
+def free_places(scenes, folder: Path) -> dict[int, dict]:
+    """seed -> free_place_flags of each scene, kept in folder/free_place.json by file name
+    (the scenes are fixed by their seed, so a later run reuses them)."""
+    from packitin_sim.scene import Scene, free_place_flags
+
+    path = folder / FREE_PLACE_FILE
+    try:
+        known = json.loads(path.read_text()) if path.exists() else {}
+    except ValueError:
+        known = {}
+    flags = {}
+    for seed, scene_file in scenes:
+        if scene_file.name not in known:
+            known[scene_file.name] = free_place_flags(Scene.load(scene_file))
+        flags[seed] = known[scene_file.name]
+    path.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
+    return flags
+
+
+def free_place_kind(flags: dict | None) -> str:
+    """The room a scene leaves: 'reachable' (a free place the tool can set the carton in),
+    'wall' (free places only where the tool cannot reach), 'none' (no free place at all)."""
+    if not flags:
+        return "unknown"
+    if flags.get("reachable"):
+        return "reachable"
+    return "wall" if flags.get("collision_free") else "none"
+
+
+FREE_PLACE_KINDS = ("reachable", "wall", "none")
 
 
 def trial_key(method: str, seed: int, scene_file: str) -> tuple:
@@ -259,6 +297,12 @@ def summarise(results: list[dict], methods) -> dict:
         replaced = [r for r in rows if r.get("new_placements", 0) > 0]
         summary[method] = {"success": len(ok), "trials": len(rows), "failures": failures,
                            "metrics": metrics,
+                           # success / trials by the room each scene leaves (free_place_kind)
+                           "by_free_place": {kind: {
+                               "success": sum(r["outcome"] == "success" for r in rows
+                                              if free_place_kind(r.get("free_place")) == kind),
+                               "trials": sum(free_place_kind(r.get("free_place")) == kind
+                                             for r in rows)} for kind in FREE_PLACE_KINDS},
                            "commits": sorted({r.get("commit", "unknown") for r in rows}),
                            # trials whose MPC replaced the pack pose after a stall, and of
                            # those the successes
@@ -307,6 +351,15 @@ def results_markdown(summary: dict, config: dict) -> str:
         lines += ["", "New placements after a stalled INSERT (trials that used one, of them "
                   "successful): " + ", ".join(f"{LABELS.get(m, m)} {n['trials']} ({n['success']})"
                                               for m, n in replaced.items())]
+    lines += ["", "Success by the room the scene leaves: a free upright place the tool can reach "
+              "/ free places only against a wall, where the tool cannot set it down / no free "
+              "place at all (the carton must make its own room):", "",
+              "| Method | Free, reachable | Free, at a wall only | No free place |",
+              "|---|---|---|---|"]
+    for method, s in summary.items():
+        cells = [f"{c['success']} / {c['trials']}" for c in
+                 (s["by_free_place"][kind] for kind in FREE_PLACE_KINDS)]
+        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     lines += ["", f"The paper ({source}):", "",
               "| Method | Success | Exec Time (s) | Dist (cm) | Force (N) |",
               "|---|---|---|---|---|"]
@@ -371,11 +424,13 @@ def parse_args(argv):
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("out/benchmark"))
     parser.add_argument("--bags", action="store_true", help="record a bag of every trial")
-    parser.add_argument("--free-space", choices=("reachable", "reduced", "none"),
-                        default="reachable",
-                        help="scenes: the carton fits only snugly, where the tool can set it "
-                             "down (reachable, default), anywhere, flush against a wall too "
-                             "(reduced), or nowhere without touching (none)")
+    parser.add_argument("--free-space", choices=("any", "reachable", "reduced", "none"),
+                        default="any",
+                        help="scenes: each seed's first settled fill, whatever room it leaves "
+                             "(any, default, the paper's random scenes); or only fills where "
+                             "the carton fits snugly where the tool can set it down "
+                             "(reachable), anywhere, flush against a wall too (reduced), or "
+                             "nowhere without touching (none)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")
@@ -432,11 +487,12 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     version = source_version()  # at the start: what the trials ran
     try:
-        scenes = make_scenes(args.seed, args.scenes, args.out / f"scenes_{args.free_space}",
-                             free_space=args.free_space)
+        scene_folder = args.out / f"scenes_{args.free_space}"
+        scenes = make_scenes(args.seed, args.scenes, scene_folder, free_space=args.free_space)
     except BenchmarkError as error:
         print(f"run_benchmark: {error}", file=sys.stderr)
         return 1
+    flags = free_places(scenes, scene_folder)
     trials = plan_trials(scenes, args.methods)
     settings = run_settings(args)
     try:
@@ -448,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
     for t in trials:
         earlier = kept.get(t.key)
         if earlier is not None:
-            results.append({**earlier, "trial": t.index})
+            results.append({**earlier, "trial": t.index, "free_place": flags[t.seed]})
     remaining = [t for t in trials if t.key not in kept]
     lock = threading.Lock()
     bar = tqdm(total=len(trials), initial=len(results), desc="trials", unit="trial",
@@ -467,6 +523,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_done(t: Trial, result: dict) -> None:
         result["commit"] = version
+        result["free_place"] = flags[t.seed]
         with lock:
             results.append(result)
             with partial.open("a") as f:

@@ -43,7 +43,7 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
     assert sorted(last) == sorted(METHODS)
     results = json.loads((out / "results.json").read_text())
     assert results["config"]["scenes"] == 2 and results["config"]["mode"] == "lockstep"
-    assert results["config"]["free_space"] == "reachable"
+    assert results["config"]["free_space"] == "any"  # the default: each seed's first fill
     assert results["config"]["commit"] not in ("", "unknown")  # the code the trials ran
     assert len(results["config"]["seeds"]) == 2
     trials = results["trials"]
@@ -61,13 +61,20 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
         assert t["seed"] in results["config"]["seeds"] and len(t["pack_pose"]) == 7
         # The pose the MPC ended with: the planned one (no stall replaced it).
         assert t["new_placements"] == 0 and t["final_pack_pose"] == t["pack_pose"]
+        assert set(t["free_place"]) == {"collision_free", "reachable"}
+        assert t["free_place"]["collision_free"] or not t["free_place"]["reachable"]
     # Every method saw the same scenes.
     assert {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "packitin"} == \
         {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "uninformed_pose"}
     markdown = (out / "results.md").read_text()
     assert "| PackItIn | 0 / 2 |" in markdown and "93 / 100" in markdown
+    for method in METHODS:  # the split by free place counts every trial once
+        split = results["methods"][method]["by_free_place"]
+        assert sum(cell["trials"] for cell in split.values()) == 2
+    assert "| No free place |" in markdown
     assert (out / "failure_metrics.png").stat().st_size > 10_000
-    assert len(list((out / "scenes_reachable").glob("scene_*.yaml"))) == 2
+    assert len(list((out / "scenes_any").glob("scene_*.yaml"))) == 2
+    assert len(json.loads((out / "scenes_any" / "free_place.json").read_text())) == 2
     lines = (out / "trials.jsonl").read_text().splitlines()
     assert sorted(json.loads(line)["trial"] for line in lines) == list(range(6))
 

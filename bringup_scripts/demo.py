@@ -2,12 +2,13 @@
 """The PackItIn demo: pack the carton into a generated, partly full crate, in simulation.
 
     demo.py [--out DIR] [--seed N] [--profile ideal|realistic|realistic_occluded]
-            [--method packitin]
+            [--method packitin] [--free-space reduced|reachable|none|any]
             [--params graph.yaml] [--realtime] [--no-video]
 
 Starts the whole graph as processes (MuJoCo hardware, estimator, planner, MPC, recorder) on
-generated scene N, waits for it, asks /plan_placement for a pose, runs the /pack_object goal
-and stops everything. Then, from the recorded bag alone, writes DIR/before.png and
+generated scene N (with --free-space, the generator's kind of scene of that seed, saved as
+DIR/scene.yaml: none leaves the carton no free place at all), waits for it, asks
+/plan_placement for a pose, runs the /pack_object goal and stops everything. Then, from the recorded bag alone, writes DIR/before.png and
 DIR/after.png (overhead, like the paper's scene figure) and DIR/run.mp4, and prints the outcome,
 the paper's metrics, the timings and where the files are. Exit code 0 when the carton reached
 the container base (FINE-TUNE, the paper's success), 1 otherwise, 2 on bad arguments.
@@ -46,6 +47,9 @@ def parse_args(argv):
                         help="ideal | realistic | realistic_occluded (profiles.yaml)")
     parser.add_argument("--method", default="packitin",
                         help="packitin | uninformed_physics | uninformed_pose")
+    parser.add_argument("--free-space", choices=("reduced", "reachable", "none", "any"),
+                        help="the kind of scene of --seed (packitin_sim.scene.GeneratorSettings;"
+                             " default: the hardware's own, reduced)")
     parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
     parser.add_argument("--realtime", action="store_true",
                         help="physics paced by the wall clock, not waiting for the MPC (the "
@@ -83,6 +87,16 @@ def main(argv: list[str] | None = None) -> int:
 
         shutil.rmtree(bag)
     out.mkdir(parents=True, exist_ok=True)
+    scene_file = None
+    if args.free_space:
+        from packitin_sim.scene import GeneratorSettings, SceneGenerationError, generate_scene
+
+        try:
+            scene_file = generate_scene(args.seed, settings=GeneratorSettings(
+                free_space=args.free_space)).save(out / "scene.yaml")
+        except SceneGenerationError as error:
+            fail(f"{error}: try another --seed", 2)
+        overrides["hardware"]["scene_file"] = str(scene_file)
     domain = ros_isolation.isolate_this_process()
     env = ros_isolation.isolated_ros_env(domain_id=domain)
     import graph
@@ -112,7 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 runner._wait(lambda: runner.scene is not None, 30.0, "/scene")
                 if not args.realtime:  # sim time stands still: settle the scene by stepping
-                    runner.reset(args.seed)
+                    if scene_file is None:
+                        runner.reset(args.seed)
+                    else:
+                        runner.reset_to_file(scene_file)
                 plan = runner.plan(args.method, args.seed)
                 p = plan.pack_pose.pose.position
                 print(f"plan: pack at ({p.x:.3f}, {p.y:.3f}, {p.z:.3f}), pushing "

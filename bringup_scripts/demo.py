@@ -8,9 +8,10 @@
 Starts the whole graph as processes (MuJoCo hardware, estimator, planner, MPC, recorder) on
 generated scene N (with --free-space, the generator's kind of scene of that seed, saved as
 DIR/scene.yaml: none leaves the carton no free place at all), waits for it, asks
-/plan_placement for a pose, runs the /pack_object goal and stops everything. Then, from the recorded bag alone, writes DIR/before.png and
-DIR/after.png (overhead, like the paper's scene figure) and DIR/run.mp4, and prints the outcome,
-the paper's metrics, the timings and where the files are. Exit code 0 when the carton reached
+/plan_placement for a pose, runs the /pack_object goal and stops everything. Then, from the
+recorded bag alone, writes DIR/before.png and DIR/after.png (overhead, like the paper's scene
+figure) and DIR/run.mp4, and prints the outcome, the paper's metrics, the timings and where
+the files are. Exit code 0 when the carton reached
 the container base (FINE-TUNE, the paper's success), 1 otherwise, 2 on bad arguments.
 
 Physics runs in lockstep with the MPC by default (it waits for each plan, so the outcome does

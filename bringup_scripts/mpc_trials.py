@@ -12,7 +12,8 @@ line. Usage:
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
                 [--cycle 0.04] [--replans 1 [--replan-as-retry]]
                 [--plan-delay cycle|none] [--objects truth|estimator]
-                [--free-space reduced|reachable|none] [--blocked-cost 0.1]
+                [--free-space reduced|reachable|none|any] [--blocked-cost 0.1]
+                [--insertion-path [--insertion-set samples=48]]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
 cycle after its state): 0.04 s by default, as the graph's lockstep_lead; in real time on two
@@ -23,7 +24,11 @@ lockstep hardware without its controller.command_delay). --objects estimator: th
 the object states from mocap frames through the physics estimator, as in the graph.
 
 --free-space: the scenes' kind (packitin_sim.scene.GeneratorSettings); reduced by default, as
-the loop's figures in the README were measured; run_benchmark.py runs reachable scenes.
+the loop's earlier figures were measured; run_benchmark.py runs `any` scenes by default.
+
+--insertion-path: before the goal, search a force-limited insertion into the planned pose
+(packitin_planner.insertion, from the poses the planner saw) and have each INSERT follow the
+held object's path it found (packitin_mpc.task.InsertionPath, the weights' path residual).
 
 --replans N: after an INSERT stalls, plan the placement again from where the objects are now
 and go for that goal instead (at most N times a scene; the MPC node's new_placements.max).
@@ -54,6 +59,8 @@ from trial import TrialRunner  # noqa: E402  (ROS-free to import)
 from packitin_estimator.physics_estimator import PhysicsEstimator  # noqa: E402
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC, is_blocked  # noqa: E402
 from packitin_mpc.costs import load_weights  # noqa: E402
+from packitin_mpc.task import InsertionPath  # noqa: E402
+from packitin_planner.insertion import InsertionSearch, InsertionSettings  # noqa: E402
 from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate  # noqa: E402
 from packitin_sim.scene import GeneratorSettings, generate_scene  # noqa: E402
@@ -107,6 +114,20 @@ def planner_settings(overrides: list[str]) -> PlannerSettings:
         kind = type(getattr(settings, key))
         settings = dataclasses.replace(settings, **{key: kind(value)})
     return settings
+
+
+def insertion_settings(overrides: list[str], threads: int, seed: int) -> InsertionSettings:
+    """InsertionSettings with `name=value` overrides (numbers), rollout threads and seed."""
+    values = {}
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if key not in InsertionSettings.__dataclass_fields__ or not value:
+            raise SystemExit(f"mpc_trials: unknown insertion setting {item!r}")
+        values[key] = json.loads(value)
+    try:
+        return InsertionSettings(**{**values, "threads": threads, "seed": seed})
+    except (TypeError, ValueError) as error:
+        raise SystemExit(f"mpc_trials: --insertion-set: {error}") from None
 
 
 def yaw_error(task, world) -> float:
@@ -170,12 +191,21 @@ def run_scene(job: dict) -> dict:
         weights = load_weights(job["weights"]) if job["weights"] else None
         mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"], job["held_mode"]), weights)
 
-        def set_goal(placement, retries=0):
+        path, searched = None, {}
+        if job["insertion_path"]:  # search how to get down, from the poses the planner saw
+            with InsertionSearch(scene, insertion_settings(job["insertion_set"], job["threads"],
+                                                           seed)) as search:
+                motion = search.search(poses, placement.pack_pos, placement.pack_quat)
+            path = InsertionPath(motion.times, motion.object_positions, motion.object_zaxes)
+            searched = {"path_reached": motion.reached_base,
+                        "path_search_s": round(motion.search_time, 1)}
+
+        def set_goal(placement, retries=0, path=None):
             mpc.set_goal(placement.pack_pos, list(placement.collision_objects),
                          None if job["no_yaw"] else placement.pack_quat, retries,
-                         blocked=is_blocked(placement.cost, job["blocked_cost"]))
+                         blocked=is_blocked(placement.cost, job["blocked_cost"]), path=path)
 
-        set_goal(placement)
+        set_goal(placement, path=path)
         trace = []
         replans = []  # (time, pack, G) of each new placement planned after a stall
 
@@ -190,6 +220,7 @@ def run_scene(job: dict) -> dict:
                 replans.append((round(e.time, 3), np.round(pack, 4).tolist(), G))
             if job["trace"]:
                 trace.append({"t": round(e.time, 3), "stage": plan.stage,
+                              "path_time": round(mpc.task.path_time, 3),
                               "held": np.round(plan.held_position, 4).tolist(),
                               "force": np.round(e.external_force, 2).tolist(),
                               "cost": round(float(plan.stats.cost), 3),
@@ -198,7 +229,7 @@ def run_scene(job: dict) -> dict:
                               "alpha": plan.stats.step_size,
                               "reg": float(plan.stats.regularization),
                               "costs": {n: round(c, 4) for n, c in mpc.optimizer.cost_breakdown(
-                                  mpc.task.target()).items() if c > 0.0},
+                                  mpc.task.target(mpc.options.horizon)).items() if c > 0.0},
                               "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
                                           for n in G}})
 
@@ -218,7 +249,7 @@ def run_scene(job: dict) -> dict:
            "pack": np.round(pack, 4).tolist(), "G": G, "cycles": result.cycles,
            "retries": mpc.task.retries, "replans": replans,
            "iteration_ms": round(result.mean_iteration_time * 1e3, 1),
-           "wall_s": round(time.perf_counter() - wall, 1)}
+           "wall_s": round(time.perf_counter() - wall, 1), **searched}
     if job["trace"]:
         path = Path(job["trace"]) / f"seed_{seed:03d}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -250,9 +281,9 @@ def main() -> None:
     parser.add_argument("--plan-from", choices=["scene", "settled"], default="scene",
                         help="plan from the generated poses, or from the poses after the "
                              "benchmark's settling burst (0.5 s, the arm holding)")
-    parser.add_argument("--free-space", choices=("reduced", "reachable", "none"),
+    parser.add_argument("--free-space", choices=("reduced", "reachable", "none", "any"),
                         default="reduced", help="the scenes' kind (run_benchmark.py's default "
-                        "is reachable; scenes of a seed that makes none are errors)")
+                        "is any; scenes of a seed that makes none are errors)")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of sim time")
     parser.add_argument("--held-mode", default="rigid", choices=["rigid", "suction"])
     parser.add_argument("--force-limit", type=float, default=0.0,
@@ -280,6 +311,11 @@ def main() -> None:
     parser.add_argument("--replans", type=int, default=0,
                         help="placements planned again from the current scene after an INSERT "
                              "stalls, at most this many per scene")
+    parser.add_argument("--insertion-path", action="store_true",
+                        help="search an insertion path for the planned pose first "
+                             "(packitin_planner.insertion) and have each INSERT follow it")
+    parser.add_argument("--insertion-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="InsertionSettings override, e.g. samples=48 (repeatable)")
     parser.add_argument("--replan-as-retry", action="store_true",
                         help="a re-planned goal starts as the stalled goal's retry")
     args = parser.parse_args()
@@ -291,6 +327,7 @@ def main() -> None:
                          f"got {args.plan_seed!r}")
     mpc_options(args.set, 1, args.held_mode)  # bad overrides fail before any work
     planner_settings(args.planner_set)
+    insertion_settings(args.insertion_set, 1, 0)
     threads = args.threads or max(1, 2 // args.jobs)
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
                  blocked_cost=args.blocked_cost,
@@ -299,7 +336,8 @@ def main() -> None:
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
                  replans=args.replans, replan_as_retry=args.replan_as_retry,
                  delayed=args.plan_delay == "cycle", objects=args.objects,
-                 plan_from=args.plan_from, free_space=args.free_space)
+                 plan_from=args.plan_from, free_space=args.free_space,
+                 insertion_path=args.insertion_path, insertion_set=args.insertion_set)
             for s in seeds]
     print(f"{len(seeds)} scene(s), {args.jobs} job(s) x {threads} thread(s), "
           f"{args.held_mode} pump, limit {args.time_limit:g} s, overrides {args.set or 'none'}",
@@ -341,6 +379,7 @@ def main() -> None:
                "replan_as_retry": args.replan_as_retry, "plan_delay": args.plan_delay,
                "objects": args.objects, "plan_seed": args.plan_seed, "plan_from": args.plan_from,
                "free_space": args.free_space, "blocked_cost": args.blocked_cost,
+               "insertion_path": args.insertion_path, "insertion_set": args.insertion_set,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",
                                                 "max_ee_force", "final_distance")}

@@ -25,6 +25,9 @@
 #                        height that has its bottom 1 cm above the walls' top, while it is more
 #                        than 5 mm (fully from 15 mm) off the pre-pack pose sideways (m); not
 #                        in the paper (optional, default 0): see below
+#   path                 INSERT with an insertion path only (packitin_mpc.task.InsertionPath):
+#                        the held object's centre (m, 3) and its z axis' x, y (2) less the
+#                        path's at each step; not in the paper (optional, default 0)
 #   control              joint torque (Nm): not in the paper; a small weight keeps the
 #                        iLQR's control Hessian well conditioned
 #
@@ -42,6 +45,7 @@ scales:
   obstacle_repulsion: 1.0
   wall_clearance: 0.001
   approach_height: 0.01
+  path: 1.0
   control: 10.0
 or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 # Deviations from the paper's Table, measured in closed loop against the emulator:
@@ -109,6 +113,7 @@ stages:
     velocity_limit: {w: 0.0, w_f: 0.0}
     obstacle_repulsion: {w: 1.0, w_f: 1.0}
     wall_clearance: {w: 1.0, w_f: 1.0}
+    path: {w: [20.0, 20.0, 20.0, 1.0, 1.0], w_f: [200.0, 200.0, 200.0, 10.0, 10.0]}
     control: {w: 0.001, w_f: 0.0}
   FINE_TUNE:
     pos_x: {w: 1.0, w_f: 200.0}

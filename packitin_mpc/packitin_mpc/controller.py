@@ -18,7 +18,14 @@ import numpy as np
 
 from packitin_mpc.costs import Weights, load_weights
 from packitin_mpc.ilqr import ILQR, IterationStats
-from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PackingTask, StageThresholds
+from packitin_mpc.task import (
+    DONE,
+    FINE_TUNE,
+    INSERT,
+    InsertionPath,
+    PackingTask,
+    StageThresholds,
+)
 from packitin_sim import panda
 from packitin_sim.emulator import PUMP_DETACHED
 from packitin_sim.scene import Scene
@@ -133,7 +140,7 @@ class PackingMPC:
 
     def set_goal(self, pack_position: np.ndarray, collision_objects: list[str],
                  pack_quat: np.ndarray | None = None, retries: int = 0,
-                 blocked: bool = False) -> None:
+                 blocked: bool = False, path: InsertionPath | None = None) -> None:
         """A new packing goal: G by name; objects not in the model (Uninformed Physics) are
         ignored; pack_quat (wxyz), when given, is the yaw to pack at; retries > 0: it replaces
         a goal that stalled so many times and starts as their retry (PackingTask). blocked:
@@ -141,7 +148,8 @@ class PackingMPC:
         floor), so a retry's INSERT plans without the container's objects: the model that
         predicts the stall would only stall again, and pushing down regardless is what is
         left. Only with a rigid hold: that model predicts no end-effector force to keep low,
-        and a suction cup pushed so was force-stopped instead of timing out. Raises
+        and a suction cup pushed so was force-stopped instead of timing out. path: an
+        insertion path for each INSERT to follow (the weights' path residual). Raises
         ValueError for a goal outside the container."""
         pack_position = np.asarray(pack_position, float)
         if pack_position.shape != (3,) or not np.all(np.isfinite(pack_position)):
@@ -167,7 +175,7 @@ class PackingMPC:
         repulsed = tuple(names.index(n) for n in collision_objects if n in names)
         inside = lambda p: bool(np.all(np.abs(container.world_to_container(p)[:2]) <= half))
         self.task = PackingTask(pack_position, repulsed, self.options.thresholds, inside,
-                                yaw_axis, self.options.timestep, retries)
+                                yaw_axis, self.options.timestep, retries, path)
         self.optimizer.reset_controls()
         self._steps_clock.reset()
         self.blocked = bool(blocked) and self.options.held_mode == "rigid"
@@ -231,7 +239,7 @@ class PackingMPC:
         held_xaxis = self._data.xmat[self.world.held_body].reshape(3, 3)[:, 0].copy()
         self.task.choose_yaw_axis(held_xaxis, float(measured.q[6]))
         stage = self.task.update(held, elapsed, held_xaxis)
-        target = self.task.target()
+        target = self.task.target(self.options.horizon)
         optimizer = self.optimizer
         blind = self.blocked and self.task.retries > 0 and stage == INSERT \
             and not self.options.uninformed_physics

@@ -20,9 +20,9 @@ from packitin_sim import panda
 STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
 RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "yaw", "ee_force", "rjl", "rjv",
              "velocity_limit", "obstacle_repulsion", "wall_clearance", "approach_height",
-             "control")
+             "path", "control")
 # Residuals a weights file may leave out (weight 0): not in the paper's Table.
-OPTIONAL_RESIDUALS = ("yaw", "velocity_limit", "wall_clearance", "approach_height")
+OPTIONAL_RESIDUALS = ("yaw", "velocity_limit", "wall_clearance", "approach_height", "path")
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "config" / "weights.yaml"
 JOINT_MID = 0.5 * (panda.JOINT_LOWER + panda.JOINT_UPPER)
 # velocity_limit's free band: this fraction of the Panda's joint velocity limits. Below the
@@ -49,7 +49,7 @@ class Weights:
 
 def _components(name: str) -> int:
     return {"ee_force": 3, "rjl": 7, "rjv": 7, "velocity_limit": 7, "control": 7, "upright": 2,
-            "wall_clearance": 4}.get(name, 1)
+            "wall_clearance": 4, "path": 5}.get(name, 1)
 
 
 def load_weights(path: str | Path | None = None) -> Weights:
@@ -84,7 +84,8 @@ def load_weights(path: str | Path | None = None) -> Weights:
                                 ("rjv", "rjv"), ("velocity_limit", "velocity_limit"),
                                 ("obstacle_repulsion", "obstacle_repulsion"),
                                 ("wall_clearance", "wall_clearance"),
-                                ("approach_height", "approach_height"), ("control", "control"))}
+                                ("approach_height", "approach_height"), ("path", "path"),
+                                ("control", "control"))}
     if any(s <= 0 for s in scales.values()):
         raise ValueError(f"{path}: scales must be positive")
     factors = data.get("insert_retry_factors") or {}
@@ -209,6 +210,10 @@ class TaskTarget:
     yaw_axis: np.ndarray | None = None  # (2,) wanted x axis of the held object in world xy
     approach: bool = False             # PRE-PACK from above: the approach_height residual
     retries: int = 0                   # INSERTs of this goal that stalled before this one
+    # An insertion path to follow over the horizon (the path residual): the held object's
+    # centre (T+1, 3) and the x, y of its z axis (T+1, 2) at each step. None: no path.
+    path_positions: np.ndarray | None = None
+    path_zaxis_xy: np.ndarray | None = None
 
 
 @dataclass
@@ -301,6 +306,7 @@ class TaskCost:
             "control": np.vstack([qt.controls, np.zeros((1, 7))]),
             "wall_clearance": wall_clearance,
             "approach_height": approach_height,
+            "path": self._path(qt, target),
         }
         if target.repulsed:
             d = qt.objects_xy[:, list(target.repulsed), :] - target.target[:2]
@@ -308,6 +314,14 @@ class TaskCost:
         else:
             blocks["obstacle_repulsion"] = np.zeros((T + 1, 1))
         return blocks
+
+    @staticmethod
+    def _path(qt: TrajectoryQuantities, target: TaskTarget) -> np.ndarray:
+        """(T+1, 5): the held object's centre and z axis (x, y) less the path's."""
+        if target.path_positions is None:
+            return np.zeros((qt.held_pos.shape[0], 5))
+        return np.hstack([qt.held_pos - target.path_positions,
+                          qt.held_zaxis[:, :2] - target.path_zaxis_xy])
 
     @staticmethod
     def _yaw(qt: TrajectoryQuantities, target: TaskTarget):
@@ -394,6 +408,10 @@ class TaskCost:
         if approach is not None:
             r, dr_dpos = approach
             add("approach_height", r, dr_dpos @ jp, dr_dpos @ jpu, weights["approach_height"])
+        if target.path_positions is not None:
+            jz, jzu = sensor_jac_x["held_zaxis"][:, :2], sensor_jac_u["held_zaxis"][:, :2]
+            add("path", blocks["path"], np.concatenate([jp, jz], axis=1),
+                np.concatenate([jpu, jzu], axis=1), weights["path"])
 
         r = np.concatenate(rows_r, axis=1)
         jx = np.concatenate(rows_jx, axis=1)

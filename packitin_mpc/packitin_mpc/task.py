@@ -16,6 +16,11 @@ stall_progress in stall_time) goes on within pre_pack_tolerance, the first PRE-P
 stood 1.9 cm off for 14 s, joint 7's limit cost balancing the pull of the pose. The first
 PRE-PACK asks to come in from above the walls (TaskTarget.approach) until it, too, stops getting
 closer sideways.
+
+An INSERT may also follow an insertion path (InsertionPath: the held object's pose over time,
+as an insertion search found it, tilted entries and sideways sweeps included): the target
+then carries the path's poses over the horizon for the path residual, from a path time that
+runs on only while the held object keeps within path_lag of it.
 """
 
 from __future__ import annotations
@@ -55,6 +60,45 @@ class StageThresholds:
     stall_progress: float = 0.005
     retry_tolerance: float = 0.01
     max_retries: int = 3
+    # m: the path time of an INSERT that follows a path waits while the held object is
+    # further than this from the path's pose.
+    path_lag: float = 0.02
+
+
+@dataclass(frozen=True)
+class InsertionPath:
+    """The held object's pose along an insertion, from the pre-pack pose down: times (n,) s
+    from the INSERT's start, its centre (n, 3) and z axis (n, 3), world frame."""
+
+    times: np.ndarray
+    positions: np.ndarray
+    zaxes: np.ndarray
+
+    def __post_init__(self) -> None:
+        times, positions, zaxes = (np.asarray(a, float) for a in
+                                   (self.times, self.positions, self.zaxes))
+        n = times.shape[0] if times.ndim == 1 else 0
+        if n < 2 or positions.shape != (n, 3) or zaxes.shape != (n, 3) or not (
+                np.all(np.isfinite(times)) and np.all(np.isfinite(positions))
+                and np.all(np.isfinite(zaxes)) and np.all(np.diff(times) > 0.0)):
+            raise ValueError("an insertion path needs n >= 2 increasing finite times, (n, 3) "
+                             "finite positions and z axes")
+        object.__setattr__(self, "times", times)
+        object.__setattr__(self, "positions", positions)
+        object.__setattr__(self, "zaxes", zaxes)
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (len(t), 3) and z axes' x, y (len(t), 2) at times t, held at the ends."""
+        t = np.asarray(t, float)
+        positions = np.column_stack([np.interp(t, self.times, self.positions[:, k])
+                                     for k in range(3)])
+        zaxis_xy = np.column_stack([np.interp(t, self.times, self.zaxes[:, k])
+                                    for k in range(2)])
+        return positions, zaxis_xy
 
 
 class PackingTask:
@@ -63,13 +107,13 @@ class PackingTask:
     def __init__(self, pack_position: np.ndarray, repulsed: tuple[int, ...],
                  thresholds: StageThresholds = StageThresholds(), inside=None,
                  yaw_axis: np.ndarray | None = None, timestep: float = 0.006,
-                 retries: int = 0):
+                 retries: int = 0, path: InsertionPath | None = None):
         """timestep: s per MPC model step (the unit of update's elapsed_steps).
         inside(p) -> bool: whether a held-object position is over the container's floor;
         reaching the pack height anywhere else is not reaching the base.
         retries: stalls of an earlier goal this one replaces (a new placement after a stall):
         it starts as their retry, lifting to its pre-pack pose first, and counts on from
-        them towards max_retries."""
+        them towards max_retries. path: an insertion path each INSERT follows."""
         self.inside = inside or (lambda p: True)
         self.pack_position = np.asarray(pack_position, float)
         self.repulsed = tuple(repulsed)
@@ -90,6 +134,8 @@ class PackingTask:
         # a retry that stopped getting closer goes on (the arm's joint-limit cost held one
         # carton 1.8 cm beside it, above the walls).
         self.approach = retries == 0
+        self.path = path
+        self.path_time = 0.0  # s along the path of this INSERT
 
     @property
     def pre_pack_position(self) -> np.ndarray:
@@ -158,9 +204,13 @@ class PackingTask:
                 and height_ok and self.yaw_error(held_xaxis) < th.pre_pack_yaw_tolerance:
             self.stage = INSERT
             self._lowest, self._stalled_steps = p[2], 0
+            self.path_time = 0.0
         elif self.stage == INSERT:
             steps = max(0, int(elapsed_steps))
             self.insert_steps += steps
+            if self.path is not None and np.linalg.norm(
+                    self.path.at([self.path_time])[0][0] - p) < th.path_lag:
+                self.path_time = min(self.path.duration, self.path_time + steps * self.timestep)
             if at_base:
                 self.stage = FINE_TUNE
             elif p[2] < self._lowest - th.stall_progress:
@@ -177,12 +227,19 @@ class PackingTask:
             self.stage = DONE
         return self.stage
 
-    def target(self) -> TaskTarget:
+    def target(self, horizon: int = 0) -> TaskTarget:
+        """What the cost asks for now; an INSERT with a path carries its poses over the
+        horizon + 1 steps from the path time (none for horizon 0)."""
         if self.stage == PRE_PACK:
             # The first way in comes from above the walls; a retry lifts among the objects.
             return TaskTarget(PRE_PACK, self.pre_pack_position, yaw_axis=self.yaw_axis,
                               approach=self.approach and self.retries == 0)
         if self.stage == INSERT:
+            positions = zaxis_xy = None
+            if self.path is not None and horizon > 0:
+                positions, zaxis_xy = self.path.at(
+                    self.path_time + self.timestep * np.arange(horizon + 1))
             return TaskTarget(INSERT, self.pack_position, self.repulsed, self.insert_steps,
-                              yaw_axis=self.yaw_axis, retries=self.retries)
+                              yaw_axis=self.yaw_axis, retries=self.retries,
+                              path_positions=positions, path_zaxis_xy=zaxis_xy)
         return TaskTarget(FINE_TUNE, self.pack_position, yaw_axis=self.yaw_axis)

@@ -46,7 +46,8 @@ def main() -> None:
 
     env = ros_isolation.isolated_ros_env(domain_id=int(os.environ["ROS_DOMAIN_ID"]))
     hardware = [str(Path(sys.executable).parent / "packitin_hardware"), "--ros-args",
-                "-p", f"scene_seed:={args.seed}", "--log-level", "warn"]
+                "-p", f"scene_seed:={args.seed}", "-p", f"render.output_dir:={out}",
+                "--log-level", "warn"]
     started = time.monotonic()
     rclpy.init()
     try:

@@ -73,11 +73,12 @@ class Probe:
 
 
 @pytest.fixture
-def hardware(in_process_graph):
+def hardware(in_process_graph, tmp_path):
     node = in_process_graph.add(HardwareNode(
         context=in_process_graph.context,
         parameter_overrides=[Parameter("scene_seed", value=3),
-                             Parameter("controller.command_timeout", value=5.0)]))
+                             Parameter("controller.command_timeout", value=5.0),
+                             Parameter("render.output_dir", value=str(tmp_path))]))
     probe = Probe(in_process_graph)
     probe.wait("/joint_states")
     return node, probe
@@ -215,6 +216,21 @@ def test_render_writes_a_png(hardware, tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     unknown = probe.call(RenderImage, "/hardware/render", RenderImage.Request(camera="nope"))
     assert not unknown.success and "no camera named 'nope'" in unknown.message
+    relative = probe.call(RenderImage, "/hardware/render",
+                          RenderImage.Request(path="sub/top.png", width=64, height=48))
+    assert relative.success and Path(relative.path) == tmp_path / "sub" / "top.png"
+
+
+def test_render_refuses_paths_outside_its_folder(hardware, tmp_path):
+    _, probe = hardware
+    for path in ("/tmp/elsewhere.png", "../escape.png", str(tmp_path / "image.txt")):
+        response = probe.call(RenderImage, "/hardware/render",
+                              RenderImage.Request(path=path, width=64, height=48))
+        assert not response.success and "render refused" in response.message, path
+    assert not (tmp_path.parent / "escape.png").exists()
+    assert not list(tmp_path.glob("*.txt"))
+    still = probe.call(RenderImage, "/hardware/render", RenderImage.Request(width=64, height=48))
+    assert still.success and Path(still.path).parent == tmp_path
 
 
 def test_lockstep_waits_for_commands(in_process_graph):

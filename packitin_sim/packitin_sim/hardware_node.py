@@ -143,7 +143,9 @@ class HardwareNode(Node):
             rotation_noise=p("mocap.rotation_noise", 0.0, "rad, std of rotation noise",
                              low=0.0, high=0.5),
             mocap_seed=p("mocap.seed", 0, "seed of the mocap noise", low=0, high=2**31 - 1),
-            output_dir=p("render.output_dir", "out/renders", "folder of renders without a path"),
+            output_dir=p("render.output_dir", "out/renders",
+                         "folder that renders go to: a request's path is relative to it, or an "
+                         "absolute path inside it"),
         )
         # The physics thread releases the GIL in every mj_step and publish; with Python's default
         # 5 ms switch interval, busy executor threads in the same process (in-process graphs)
@@ -564,8 +566,10 @@ class HardwareNode(Node):
 
     def _on_render(self, request, response):
         camera = request.camera or "overhead"
-        path = Path(request.path) if request.path else (
-            Path(self.params["output_dir"]) / f"{camera}_{self.emulator.time:08.3f}.png")
+        path, refusal = self._render_path(request.path, camera)
+        if refusal:
+            response.success, response.message = False, f"render refused: {refusal}"
+            return response
         try:
             with self._lock:
                 render_png(self.world.model, self.world.data, path, camera,
@@ -575,6 +579,19 @@ class HardwareNode(Node):
             return response
         response.success, response.message, response.path = True, "rendered", str(path)
         return response
+
+    def _render_path(self, requested: str, camera: str) -> tuple[Path | None, str]:
+        """The file a render goes to, inside render.output_dir (a service must not write
+        anywhere it is asked to), or the reason it is refused."""
+        folder = Path(self.params["output_dir"]).resolve()
+        if not requested:
+            return folder / f"{camera}_{self.emulator.time:08.3f}.png", ""
+        path = (folder / requested).resolve()  # an absolute request replaces the folder
+        if not path.is_relative_to(folder):
+            return None, f"{requested!r} is outside render.output_dir ({folder})"
+        if path.suffix.lower() != ".png":
+            return None, f"{requested!r} is not a .png file"
+        return path, ""
 
     def destroy_node(self):
         self._running = False

@@ -5,7 +5,7 @@
                      uninformed_pose] [--profile ideal|realistic|realistic_occluded]
                      [--workers 1] [--out DIR]
                      [--bags] [--free-space any|reachable|reduced|none] [--mode lockstep|realtime]
-                     [--time-limit 20] [--params YAML]
+                     [--time-limit 20] [--params YAML] [--insertion-path]
 
 The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
 skipped) and saved into DIR/scenes_<free space>, so every method packs exactly the same scenes.
@@ -21,9 +21,10 @@ failure, object detached.
 
 Writes DIR/results.json (per trial, and per method under methods.<name>), DIR/results.md (our
 table beside the paper's), DIR/failure_metrics.png (box plots of M_pos, M_rot and M_per for
-successful and failed trials, like the paper's failure-mode figure) and with --bags a bag per
-trial in DIR/bags; DIR/trials.jsonl gets a line per trial as it ends. Ends with one JSON
-line: the success count of each method.
+successful and failed trials, like the paper's failure-mode figure), for each failed trial an
+overhead render before and after in DIR/images and, per method, a contact sheet of them
+(DIR/failures_<method>.png), and with --bags a bag per trial in DIR/bags; DIR/trials.jsonl gets
+a line per trial as it ends. Ends with one JSON line: the success count of each method.
 
 --resume keeps the finished trials of DIR/trials.jsonl (a run interrupted with Ctrl-C, or one
 too long for a sitting) and runs only the others: the same scenes, methods and settings, which
@@ -47,6 +48,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ros_isolation  # noqa: E402
 
+IMAGES = "images"  # DIR/images: overhead renders of each failed trial, before and after
 FAILURES = ("timeout", "force_failure", "object_detached", "aborted", "error")
 METRICS = ("execution_time", "final_distance", "mean_ee_force", "m_pos", "m_rot", "m_per",
            "planning_time")
@@ -153,7 +155,8 @@ def trial_key(method: str, seed: int, scene_file: str) -> tuple:
 def run_settings(args) -> dict:
     """What decides a trial's outcome besides its scene and method: a resume must match it."""
     return {"seed": args.seed, "profile": args.profile, "free_space": args.free_space,
-            "mode": args.mode, "time_limit": args.time_limit, "overrides": args.extra}
+            "mode": args.mode, "time_limit": args.time_limit, "overrides": args.extra,
+            **({"insertion_path": True} if args.insertion_path else {})}
 
 
 def finished_trials(out: Path, settings: dict, trials: list[Trial]) -> dict:
@@ -224,6 +227,7 @@ class Worker:
         overrides = trial_lib.graph_overrides(args.profile, method, args.mode == "lockstep",
                                               args.extra, self.profiles)
         overrides.setdefault("hardware", {})["scene_file"] = str(trials[0].scene_file)
+        overrides["hardware"]["render.output_dir"] = str(args.out / IMAGES)
         env = ros_isolation.isolated_ros_env(domain_id=self.domain)
         logs = args.out / "logs" / f"worker{self.number}_{method}"
         context = rclpy.Context()
@@ -235,7 +239,8 @@ class Worker:
                 # In lockstep, estimates flow only once the runner steps the hardware (reset).
                 graph.wait_until_up(context, timeout=180.0, cancelled=self.stop.is_set,
                                     estimates=not lockstep)
-                runner = trial_lib.TrialRunner(context=context, lockstep=lockstep)
+                runner = trial_lib.TrialRunner(context=context, lockstep=lockstep,
+                                               insertion_path=args.insertion_path)
                 try:
                     for t in trials:
                         if self.stop.is_set():
@@ -251,10 +256,13 @@ class Worker:
 
         started = time.monotonic()
         bag = None
+        images: dict[str, str] = {}
+        name = f"{t.method}_{t.seed:06d}"
         try:
             runner.reset_to_file(t.scene_file)
+            images["before"] = self._render(runner, f"{name}_before.png")
             if self.args.bags:
-                bag = self.args.out / "bags" / f"{t.method}_{t.seed:06d}"
+                bag = self.args.out / "bags" / name
                 self._start_recorder(processes, bag, t)
             result = runner.run(t.seed, t.method, reset=False, time_limit=self.args.time_limit,
                                 timeout=self.args.trial_timeout).as_dict()
@@ -264,11 +272,28 @@ class Worker:
         finally:
             if bag is not None:
                 processes.stop("recorder", timeout=10.0)
+        if result["outcome"] == "success":  # pictures are for the failures
+            for image in images.values():
+                (self.args.out / image).unlink(missing_ok=True)
+        elif images.get("before"):
+            images["after"] = self._render(runner, f"{name}_after.png")
+            result["images"] = {k: v for k, v in images.items() if v}
         result.update(trial=t.index, worker=self.number, scene_file=t.scene_file.name,
                       trial_wall_time=time.monotonic() - started)
         if bag is not None:
             result["bag"] = str(bag.relative_to(self.args.out))
         return result
+
+    def _render(self, runner, name: str) -> str:
+        """An overhead PNG of the hardware's scene in DIR/images ('' if it could not be made:
+        a picture never fails a trial)."""
+        import trial as trial_lib
+
+        try:
+            runner.render(name)
+        except trial_lib.TrialError:
+            return ""
+        return f"{IMAGES}/{name}"
 
     def _start_recorder(self, processes, bag: Path, t: Trial) -> None:
         import graph
@@ -413,6 +438,49 @@ def failure_box_plots(results: list[dict], path: Path) -> Path:
     return path
 
 
+def failure_contact_sheets(results: list[dict], out: Path, columns: int = 4,
+                           most: int = 48) -> list[Path]:
+    """One PNG per method with failures: each failed trial's overhead view before and after
+    (side by side) under its seed, outcome and final distance, so one look shows how it fails."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from PIL import Image
+
+    sheets = []
+    for method in dict.fromkeys(r["method"] for r in results):
+        failed = [r for r in results if r["method"] == method and r["outcome"] != "success"
+                  and r.get("images", {}).get("after")
+                  and (out / r["images"]["after"]).exists()
+                  and (out / r["images"]["before"]).exists()][:most]
+        if not failed:
+            continue
+        rows = -(-len(failed) // columns)
+        fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 1.75 * rows + 0.5),
+                                 squeeze=False)
+        for ax in axes.flat:
+            ax.axis("off")
+        for ax, r in zip(axes.flat, failed, strict=False):
+            before, after = (np.asarray(Image.open(out / r["images"][k]).convert("RGB"))
+                             for k in ("before", "after"))
+            gap = np.full((before.shape[0], 6, 3), 255, dtype=np.uint8)
+            ax.imshow(np.hstack([before, gap, after]))
+            distance = r.get("final_distance")
+            where = f", {distance * 100:.1f} cm" if distance is not None else ""
+            ax.set_title(f"seed {r['seed']}: {r['outcome']}{where}", fontsize=8)
+        total = sum(1 for r in results if r["method"] == method and r["outcome"] != "success")
+        fig.suptitle(f"{LABELS.get(method, method)}: {len(failed)} of {total} failures, "
+                     "before | after (overhead)", fontsize=10)
+        fig.tight_layout()
+        path = out / f"failures_{method}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        sheets.append(path)
+    return sheets
+
+
 def parse_args(argv):
     import trial as trial_lib
 
@@ -435,6 +503,9 @@ def parse_args(argv):
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")
     parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
+    parser.add_argument("--insertion-path", action="store_true",
+                        help="PackItIn's plans also search an insertion path (the planner's "
+                             "insertion.* parameters) that its goals follow")
     parser.add_argument("--resume", action="store_true",
                         help="keep the finished trials in --out and run only the others")
     args = parser.parse_args(argv)
@@ -554,6 +625,7 @@ def main(argv: list[str] | None = None) -> int:
     config = {"scenes": len(scenes), "seed": args.seed, "seeds": [s for s, _ in scenes],
               "methods": args.methods, "profile": args.profile, "workers": args.workers,
               "free_space": args.free_space, "mode": args.mode, "time_limit": args.time_limit,
+              "insertion_path": args.insertion_path,
               "overrides": args.extra,
               "command": command, "commit": version,
               "commits": sorted({r.get("commit", "unknown") for r in results}),
@@ -563,7 +635,9 @@ def main(argv: list[str] | None = None) -> int:
         {"config": config, "methods": summary, "trials": results}, indent=2) + "\n")
     (args.out / "results.md").write_text(results_markdown(summary, config))
     failure_box_plots(results, args.out / "failure_metrics.png")
-    print(f"results in {args.out} (results.json, results.md, failure_metrics.png); "
+    sheets = failure_contact_sheets(results, args.out)
+    print(f"results in {args.out} (results.json, results.md, failure_metrics.png"
+          f"{''.join(', ' + p.name for p in sheets)}); "
           f"{config['wall_time']:.0f} s")
     print(json.dumps({method: s["success"] for method, s in summary.items()}))
     return 0

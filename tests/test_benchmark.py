@@ -63,6 +63,8 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
         assert t["new_placements"] == 0 and t["final_pack_pose"] == t["pack_pose"]
         assert set(t["free_place"]) == {"collision_free", "reachable"}
         assert t["free_place"]["collision_free"] or not t["free_place"]["reachable"]
+        for moment in ("before", "after"):  # a failure's pictures
+            assert (out / t["images"][moment]).read_bytes()[:4] == b"\x89PNG", t["images"]
     # Every method saw the same scenes.
     assert {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "packitin"} == \
         {(t["seed"], t["scene_file"]) for t in trials if t["method"] == "uninformed_pose"}
@@ -73,6 +75,8 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
         assert sum(cell["trials"] for cell in split.values()) == 2
     assert "| No free place |" in markdown
     assert (out / "failure_metrics.png").stat().st_size > 10_000
+    for method in METHODS:  # two failures each: one contact sheet each
+        assert (out / f"failures_{method}.png").stat().st_size > 10_000
     assert len(list((out / "scenes_any").glob("scene_*.yaml"))) == 2
     assert len(json.loads((out / "scenes_any" / "free_place.json").read_text())) == 2
     lines = (out / "trials.jsonl").read_text().splitlines()

@@ -3,7 +3,7 @@
 
     demo.py [--out DIR] [--seed N] [--profile ideal|realistic|realistic_occluded]
             [--method packitin] [--free-space reduced|reachable|none|any]
-            [--params graph.yaml] [--realtime] [--no-video]
+            [--params graph.yaml] [--realtime] [--no-video] [--insertion-path]
 
 Starts the whole graph as processes (MuJoCo hardware, estimator, planner, MPC, recorder) on
 generated scene N (with --free-space, the generator's kind of scene of that seed, saved as
@@ -58,6 +58,9 @@ def parse_args(argv):
                              "machine's speed)")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--no-video", action="store_true")
+    parser.add_argument("--insertion-path", action="store_true",
+                        help="PackItIn's plan also searches an insertion path (seconds more) "
+                             "that the goal follows")
     return parser.parse_args(argv)
 
 
@@ -123,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
             up = time.monotonic() - started
             print(f"graph up in {up:.1f} s (ROS_DOMAIN_ID={domain}, LOCALHOST); "
                   f"scene seed {args.seed}, profile {args.profile}, method {args.method}")
-            runner = trial.TrialRunner(lockstep=not args.realtime)
+            runner = trial.TrialRunner(lockstep=not args.realtime,
+                                       insertion_path=args.insertion_path)
             try:
                 runner._wait(lambda: runner.scene is not None, 30.0, "/scene")
                 if not args.realtime:  # sim time stands still: settle the scene by stepping
@@ -136,6 +140,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"plan: pack at ({p.x:.3f}, {p.y:.3f}, {p.z:.3f}), pushing "
                       f"{list(plan.collision_objects) or 'nothing'}; J={plan.cost:.4f} over "
                       f"{plan.samples_evaluated} samples in {plan.planning_time * 1e3:.0f} ms")
+                if plan.insertion_path.times:
+                    path = plan.insertion_path
+                    print(f"insertion path: {path.times[-1]:.1f} s, "
+                          f"{'reaches' if path.reached_base else 'does not reach'} the base "
+                          f"in the search, pushes up to {path.max_push:.0f} N "
+                          f"(searched in {path.search_time:.1f} s)")
                 result = _pack(runner, args, plan, stop)
             except trial.TrialError as error:
                 fail(f"{error} (logs in {out / 'logs'})")

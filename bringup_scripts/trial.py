@@ -81,6 +81,15 @@ def graph_overrides(profile: str, method: str, lockstep: bool, extra: dict | Non
     return overrides
 
 
+def insertion_summary(path) -> dict:
+    """TrialResult's fields of a plan's packitin_msgs/InsertionPath."""
+    if not path.times:
+        return {}
+    return {"insertion_path_points": len(path.times),
+            "insertion_path_reached": bool(path.reached_base),
+            "insertion_search_time": float(path.search_time)}
+
+
 def plan_strategy(method: str) -> int:
     from packitin_msgs.srv import PlanPlacement
 
@@ -108,6 +117,11 @@ class TrialResult:
     new_placements: int = 0       # times the MPC replaced the pack pose after a stall ...
     final_pack_pose: list[float] = field(default_factory=list)  # ... ending with this one
     final_collision_objects: list[str] = field(default_factory=list)
+    # The planner's insertion path (TrialRunner(insertion_path=True), PackItIn only): its
+    # points (0: none), whether its searched motion reached the base, the search's wall time.
+    insertion_path_points: int = 0
+    insertion_path_reached: bool | None = None
+    insertion_search_time: float | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -120,14 +134,15 @@ class TrialRunner:
 
     SETTLE_STEPS = 500  # 0.5 s at the hardware's 1 ms step
 
-    def __init__(self, context=None, name: str = "packitin_trial", lockstep: bool = False):
+    def __init__(self, context=None, name: str = "packitin_trial", lockstep: bool = False,
+                 insertion_path: bool = False):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from std_srvs.srv import SetBool
 
         from packitin_msgs.action import PackObject
         from packitin_msgs.msg import ObjectStateArray, SceneDescription, TaskStatus
-        from packitin_msgs.srv import PlanPlacement, ResetScene, StepSimulation
+        from packitin_msgs.srv import PlanPlacement, RenderImage, ResetScene, StepSimulation
         from packitin_sim.ros_util import LATCHED
         from packitin_sim.ros_util import ThreadSafeActionClient as ActionClient
 
@@ -146,8 +161,11 @@ class TrialRunner:
         self.planner = n.create_client(PlanPlacement, "/plan_placement")
         self.reset_client = n.create_client(ResetScene, "/hardware/reset")
         self.lockstep = lockstep
+        # PackItIn's plans also get an insertion path, which its goals follow.
+        self.insertion_path = insertion_path
         self.pause_client = n.create_client(SetBool, "/hardware/pause")
         self.step_client = n.create_client(StepSimulation, "/hardware/step")
+        self.render_client = n.create_client(RenderImage, "/hardware/render")
         self.action = ActionClient(n, PackObject, "/pack_object")
         self._estimates_since_reset = 0
         self._estimate_stamp = -math.inf  # s (sim time) of the newest estimate
@@ -228,6 +246,17 @@ class TrialRunner:
             return call_service(client, request, timeout)
         except TimeoutError as error:
             raise TrialError(str(error)) from None
+
+    def render(self, path: str, camera: str = "overhead", width: int = 480,
+               height: int = 360, timeout: float = 30.0) -> str:
+        """A PNG of the hardware's scene now; path is relative to its render.output_dir."""
+        from packitin_msgs.srv import RenderImage
+
+        response = self._call(self.render_client, RenderImage.Request(
+            camera=camera, path=path, width=width, height=height), timeout)
+        if not response.success:
+            raise TrialError(response.message)
+        return response.path
 
     def reset(self, seed: int, timeout: float = 60.0):
         """The hardware on generated scene `seed`, and the estimator tracking it."""
@@ -332,7 +361,9 @@ class TrialRunner:
         from packitin_msgs.srv import PlanPlacement
 
         request = PlanPlacement.Request(strategy=plan_strategy(method), seed=int(seed),
-                                        scene_id=self.scene.scene_id if self.scene else "")
+                                        scene_id=self.scene.scene_id if self.scene else "",
+                                        insertion_path=self.insertion_path
+                                        and method == "packitin")
 
         def ask():
             response = self._call(self.planner, request, timeout)
@@ -353,7 +384,8 @@ class TrialRunner:
         goal = PackObject.Goal(pack_pose=plan.pack_pose,
                                collision_objects=list(plan.collision_objects),
                                time_limit=float(time_limit), scene_id=scene.scene_id,
-                               plan_cost=float(plan.cost))
+                               plan_cost=float(plan.cost),
+                               insertion_path=plan.insertion_path)
         with self._lock:
             self._metrics = FailureMetrics(held=scene.object_to_pack.name,
                                            objects=[o.name for o in scene.objects])
@@ -404,4 +436,5 @@ class TrialRunner:
             planning_time=float(plan.planning_time), wall_time=wall,
             pack_pose=pose(plan.pack_pose.pose), new_placements=int(result.new_placements),
             final_pack_pose=pose(result.pack_pose.pose),
-            final_collision_objects=list(result.collision_objects))
+            final_collision_objects=list(result.collision_objects),
+            **insertion_summary(plan.insertion_path))

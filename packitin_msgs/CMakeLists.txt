@@ -49,6 +49,7 @@ set(msg_files
   "msg/TaskStatus.msg"
   "msg/MpcDiagnostics.msg"
   "msg/RobotStatus.msg"
+  "msg/InsertionPath.msg"
 )
 set(srv_files
   "srv/PlanPlacement.srv"

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import trial
 from action_msgs.msg import GoalStatus
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import Point, PoseStamped, Vector3
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -24,9 +24,10 @@ from trajectory_msgs.msg import JointTrajectory
 
 import ros_isolation
 from packitin_mpc.controller import MPCOptions
-from packitin_mpc.mpc_node import MpcNode, pack_target
+from packitin_mpc.mpc_node import MpcNode, insertion_path, pack_target
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
+    InsertionPath,
     MpcDiagnostics,
     ObjectState,
     ObjectStateArray,
@@ -112,12 +113,14 @@ class Client:
         return [t for t in self.trajectories if len(t.points) == 1]
 
     def send(self, position=PACK, time_limit: float = 0.0, scene_id: str = "",
-             collision_objects: tuple[str, ...] = (), plan_cost: float = 0.0):
+             collision_objects: tuple[str, ...] = (), plan_cost: float = 0.0,
+             insertion_path: InsertionPath | None = None):
         """Send a goal; returns its goal handle (accepted or not)."""
         assert self.action.wait_for_server(timeout_sec=20.0), "no /pack_object server"
         goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit),
                                scene_id=scene_id, collision_objects=list(collision_objects),
-                               plan_cost=float(plan_cost))
+                               plan_cost=float(plan_cost),
+                               insertion_path=insertion_path or InsertionPath())
         goal.pack_pose.header.frame_id = "world"
         p = goal.pack_pose.pose.position
         p.x, p.y, p.z = (float(v) for v in position)
@@ -503,6 +506,44 @@ def test_a_goal_costing_more_than_blocked_cost_is_blocked_with_a_rigid_hold(in_p
         assert mpc.mpc.blocked == blocked, plan_cost
         handle.cancel_goal_async()
         assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
+
+
+def straight_path(top: float, n: int = 5) -> InsertionPath:
+    """A path from `top` m above PACK straight down to it, over 2 s."""
+    return InsertionPath(
+        times=[float(t) for t in np.linspace(0.0, 2.0, n)],
+        positions=[Point(x=float(PACK[0]), y=float(PACK[1]), z=float(PACK[2] + top * (1 - f)))
+                   for f in np.linspace(0.0, 1.0, n)],
+        z_axes=[Vector3(x=0.0, y=0.0, z=1.0) for _ in range(n)])
+
+
+def test_a_goal_follows_its_insertion_path_and_a_broken_one_is_rejected(in_process_graph,
+                                                                      tmp_path):
+    graph = in_process_graph
+    start_hardware(graph, tmp_path)
+    mpc = start_mpc(graph, held_mode="rigid")
+    client = Client(graph)
+    wait_ready(graph, mpc)
+    handle = client.send(insertion_path=straight_path(0.1))
+    assert handle.accepted
+    assert mpc.mpc.task.path is not None and mpc.mpc.task.path.duration == pytest.approx(2.0)
+    handle.cancel_goal_async()
+    assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
+    broken = straight_path(0.1)
+    broken.z_axes.pop()  # one z axis short
+    assert not client.send(insertion_path=broken).accepted
+    backwards = straight_path(0.1)
+    backwards.times.reverse()
+    assert not client.send(insertion_path=backwards).accepted
+    assert client.send().accepted and mpc.mpc.task.path is None  # none: no path
+
+
+def test_an_empty_insertion_path_is_none_and_a_full_one_keeps_its_points():
+    assert insertion_path(InsertionPath()) is None
+    path = insertion_path(straight_path(0.1, n=3))
+    np.testing.assert_allclose(path.times, [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(path.positions[:, 2], PACK[2] + np.array([0.1, 0.05, 0.0]))
+    np.testing.assert_allclose(path.zaxes, [[0, 0, 1]] * 3)
 
 
 MPC_EXE = str(Path(sys.executable).parent / "packitin_mpc")

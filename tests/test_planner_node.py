@@ -260,6 +260,33 @@ def test_geometry_from_a_scene_file_instead_of_the_topic(in_process_graph, tmp_p
     assert inside_container(response.pack_pose.pose)
 
 
+def test_an_insertion_path_comes_with_the_plan_when_asked_for(in_process_graph):
+    planner = start_planner(in_process_graph, num_samples=40, **{
+        "insertion.samples": 12, "insertion.iterations": 2})
+    client = Client(in_process_graph)
+    client.publish_scene()
+    client.state = state_message()
+    wait_until_planner_has(in_process_graph, planner, version=1)
+    plain = client.call(seed=3)
+    assert plain.success and not plain.insertion_path.times  # not asked for: none
+    response = client.call(seed=3, insertion_path=True)
+    assert response.success, response.message
+    path = response.insertion_path
+    assert response.pack_pose.pose == plain.pack_pose.pose  # the same plan, with a path
+    assert len(path.times) == len(path.positions) == len(path.z_axes) >= 2
+    assert np.all(np.diff(path.times) > 0) and path.search_time > 0.0
+    start, end = (np.array([p.x, p.y, p.z]) for p in (path.positions[0], path.positions[-1]))
+    pack, _ = from_pose(response.pack_pose.pose)
+    # From above the pose (the pre-pack clearance) down towards it, however far it got.
+    assert start[2] > pack[2] + 0.08 and end[2] < start[2] - 0.02
+    assert np.linalg.norm(start[:2] - pack[:2]) < 0.01
+    for axis in path.z_axes:
+        assert math.isclose(math.hypot(axis.x, axis.y, axis.z), 1.0, abs_tol=1e-6)
+    assert "insertion path of" in response.message
+    bad = planner.set_parameters([Parameter("insertion.samples", value=0)])[0]
+    assert not bad.successful  # validated as it is set
+
+
 def test_cost_parameters_are_validated_when_set(in_process_graph):
     planner = start_planner(in_process_graph)
     assert planner.set_parameters([Parameter("weights", value=[1.0, 2.0])])[0].successful is False

@@ -36,6 +36,10 @@ blocked_cost is blocked: the planner expects the object to stay up there, as the
 the container's objects does, so with a rigid hold the INSERTs that retry after a stall plan
 without them (the Uninformed Physics model) and push down regardless.
 
+A goal with an insertion_path (from /plan_placement's insertion search) has each of its INSERTs
+follow that path of the held object (the weights' path residual), tilted entries and sideways
+pushes included; new placements come without one.
+
 Bad input: a goal is rejected, with the reason logged and published on /mpc/status, when there
 is no scene or state yet, when its frame is not the world frame, or when the pack position is
 outside the container. A NaN, incomplete or stale state skips the cycle (throttled warning) and
@@ -77,7 +81,7 @@ from packitin_mpc.controller import (
     plan_points,
 )
 from packitin_mpc.costs import load_weights
-from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, StageThresholds
+from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, InsertionPath, StageThresholds
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
     MpcDiagnostics,
@@ -227,6 +231,20 @@ def pack_target(pose: Pose) -> tuple[np.ndarray, np.ndarray | None]:
     if not np.all(np.isfinite(orientation)):
         raise ValueError(f"the pack pose's orientation is not finite: {orientation.tolist()}")
     return position, orientation if np.linalg.norm(orientation) > 1e-6 else None
+
+
+def insertion_path(msg) -> InsertionPath | None:
+    """A goal's insertion path (packitin_msgs/InsertionPath), None when it has no points.
+    Raises ValueError for lengths that disagree or times that do not increase."""
+    n = len(msg.times)
+    if n == 0 and not msg.positions and not msg.z_axes:
+        return None
+    if len(msg.positions) != n or len(msg.z_axes) != n:
+        raise ValueError(f"the insertion path has {n} times, {len(msg.positions)} positions "
+                         f"and {len(msg.z_axes)} z axes: they must be as many")
+    return InsertionPath(np.asarray(msg.times, float),
+                         np.array([[q.x, q.y, q.z] for q in msg.positions], float).reshape(n, 3),
+                         np.array([[v.x, v.y, v.z] for v in msg.z_axes], float).reshape(n, 3))
 
 
 def default_weights_file() -> str:
@@ -550,6 +568,7 @@ class MpcNode(Node):
             return self._reject(f"no object states yet on {self.object_state_topic}")
         try:
             position, orientation = pack_target(goal.pack_pose.pose)
+            path = insertion_path(goal.insertion_path)
         except ValueError as error:
             return self._reject(str(error))
         with self._mpc_lock:
@@ -557,7 +576,7 @@ class MpcNode(Node):
                 return self._reject("the scene changed while the goal arrived: send it again")
             try:
                 mpc.set_goal(position, list(goal.collision_objects), orientation,
-                             blocked=self._blocked(goal.plan_cost))
+                             blocked=self._blocked(goal.plan_cost), path=path)
             except ValueError as error:
                 return self._reject(str(error))
             task, blocked = mpc.task, mpc.blocked
@@ -574,6 +593,7 @@ class MpcNode(Node):
             f"goal accepted: pack at {np.round(position, 3).tolist()}, G = "
             f"{episode.collision_objects}, limit {episode.time_limit:g} s"
             + (f" (not in the model, ignored: {unknown})" if unknown else "")
+            + (f"; each INSERT follows a {path.duration:.1f} s insertion path" if path else "")
             + (f"; blocked (plan cost {goal.plan_cost:.3g}): retries insert without the "
                f"objects" if blocked else ""))
         self._wake.set()

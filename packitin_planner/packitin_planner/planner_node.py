@@ -21,15 +21,16 @@ import traceback
 import mujoco.rollout
 import numpy as np
 import rclpy
-from geometry_msgs.msg import Point
+from geometry_msgs.msg import Point, Vector3
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from packitin_msgs.msg import ObjectStateArray, SceneDescription
+from packitin_msgs.msg import InsertionPath, ObjectStateArray, SceneDescription
 from packitin_msgs.srv import PlanPlacement
+from packitin_planner.insertion import InsertionMotion, InsertionSearch, InsertionSettings
 from packitin_planner.placement import (
     STRATEGY_PHYSICS_INFORMED,
     STRATEGY_RANDOM,
@@ -136,6 +137,18 @@ class PlannerNode(Node):
                              "the objects that can be packed; empty = packitin_sim's",
                              read_only=True),
             markers=p("markers", True, "publish /plan_placement/markers"),
+            insertion_samples=p("insertion.samples", InsertionSettings.samples, "insertion "
+                                "search (requests with insertion_path): rollouts per "
+                                "cross-entropy iteration", low=1, high=100_000),
+            insertion_iterations=p("insertion.iterations", InsertionSettings.iterations,
+                                   "insertion search: cross-entropy iterations", low=1,
+                                   high=1000),
+            insertion_force_limit=p("insertion.force_limit", InsertionSettings.force_limit,
+                                    "N per axis the searched motion may push with", low=1.0,
+                                    high=200.0),
+            insertion_duration=p("insertion.duration", InsertionSettings.duration, "s from "
+                                 "the pre-pack pose to the pack pose along the searched "
+                                 "motion", low=0.5, high=20.0),
         )
         self.settings = self._settings_from(self.params)  # raises on bad values: start-up error
         self.catalogue = load_catalogue(self.params["catalogue_file"] or None)
@@ -145,6 +158,9 @@ class PlannerNode(Node):
         self._state: ObjectStateArray | None = None
         self._state_received = 0.0
         self._planners: dict[str, PlacementPlanner] = {}
+        self._search: InsertionSearch | None = None  # of self._search_scene, built on use
+        self._search_scene: Scene | None = None
+        self._planned_from: tuple[Scene, ObjectStateArray] | None = None
         self._rollout = mujoco.rollout.Rollout(nthread=int(self.params["threads"]))
 
         planning = MutuallyExclusiveCallbackGroup()  # one plan at a time: planners are stateful
@@ -201,8 +217,11 @@ class PlannerNode(Node):
         for parameter in parameters:
             if parameter.name in _COST_PARAMETERS or parameter.name == "markers":
                 values[parameter.name] = parameter.value
+            elif parameter.name.startswith("insertion."):
+                values[parameter.name.replace(".", "_")] = parameter.value
         try:
             settings = self._settings_from(values)
+            self._insertion_settings(values)
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         with self._lock:
@@ -265,6 +284,19 @@ class PlannerNode(Node):
         response.collision_objects = list(result.collision_objects)
         response.cost = float(result.cost)
         response.samples_evaluated = result.samples_evaluated
+        if request.insertion_path:
+            try:
+                motion = self._search_insertion(result, request)
+            except Exception as error:  # noqa: BLE001 - a pose without a path is still a plan
+                result.notes.append(f"no insertion path: {type(error).__name__}: {error}")
+                self.get_logger().error(f"insertion search failed\n{traceback.format_exc()}")
+            else:
+                response.insertion_path = insertion_path_msg(motion)
+                result.notes.append(
+                    f"insertion path of {motion.times[-1]:.1f} s "
+                    f"({'reaches' if motion.reached_base else 'does not reach'} the base in "
+                    f"the search, pushes up to {motion.max_push:.0f} N; "
+                    f"{motion.rollouts} rollouts in {motion.search_time:.1f} s)")
         response.planning_time = time.perf_counter() - start
         # The scene planned in, not the planner's: a planner built for an earlier scene of the
         # same geometry is kept (its model holds), and its scene's id is that scene's.
@@ -308,6 +340,7 @@ class PlannerNode(Node):
                 f"{scene.scene_id!r}: a newer /scene may be on its way, ask again")
         planner = self._planner_for(scene, request.object_name or scene.object_to_pack)
         planner.settings = settings
+        self._planned_from = (scene, state)  # for the insertion search that may follow
         result = planner.plan(
             poses_from_states(state),
             num_samples=int(request.num_samples) or None,  # 0 = the node's default
@@ -318,6 +351,34 @@ class PlannerNode(Node):
         if age > 1.0:
             result.notes.append(f"planned from a state received {age:.1f} s ago")
         return result, planner, state.header.frame_id or DEFAULT_FRAME, scene.scene_id
+
+    @staticmethod
+    def _insertion_settings(values: dict) -> InsertionSettings:
+        return InsertionSettings(
+            samples=int(values["insertion_samples"]),
+            iterations=int(values["insertion_iterations"]),
+            elites=min(InsertionSettings.elites, int(values["insertion_samples"])),
+            force_limit=float(values["insertion_force_limit"]),
+            duration=float(values["insertion_duration"]), threads=int(values["threads"]))
+
+    def _search_insertion(self, result: PlacementResult,
+                          request: PlanPlacement.Request) -> InsertionMotion:
+        """A force-limited insertion into the planned pose, from the poses it planned from
+        (called in the planning group only: one search at a time)."""
+        scene, state = self._planned_from
+        with self._lock:
+            params = dict(self.params)
+        if (request.object_name or scene.object_to_pack) != scene.object_to_pack:
+            raise PlanningInputError("an insertion path is searched for the scene's object to "
+                                     "pack only")
+        settings = self._insertion_settings(params)
+        if self._search is None or self._search_scene is not scene \
+                or self._search.settings != settings:
+            if self._search is not None:
+                self._search.close()
+            self._search, self._search_scene = InsertionSearch(scene, settings), scene
+        return self._search.search(poses_from_states(state), result.pack_pos, result.pack_quat,
+                                   seed=int(request.seed))
 
     def _planner_for(self, scene: Scene, object_name: str) -> PlacementPlanner:
         """The planner of scene and object, built (model compile, a few ms) on first use."""
@@ -399,11 +460,28 @@ class PlannerNode(Node):
             for planner in self._planners.values():
                 planner.close()
             self._planners.clear()
+            if self._search is not None:
+                self._search.close()
+                self._search = None
         if self._rollout is not None:
             self._rollout.close()
             self._rollout = None
         self._reader.destroy_node()
         return super().destroy_node()
+
+
+def insertion_path_msg(motion: InsertionMotion, every: int = 10) -> InsertionPath:
+    """The searched motion's path of the held object, one point in `every` steps (and its
+    last): 40 ms apart at the default timestep, finer than the MPC's horizon needs."""
+    index = np.unique(np.append(np.arange(0, len(motion.times), every), len(motion.times) - 1))
+    return InsertionPath(
+        times=[float(t) for t in motion.times[index]],
+        positions=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                   for p in motion.object_positions[index]],
+        z_axes=[Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+                for v in motion.object_zaxes[index]],
+        reached_base=bool(motion.reached_base), max_push=float(motion.max_push),
+        search_time=float(motion.search_time))
 
 
 def _shape(marker: Marker, spec: ObjectSpec, grow: float = 0.0) -> None:

@@ -365,6 +365,9 @@ class TrialRunner:
                                         insertion_path=self.insertion_path
                                         and method == "packitin")
 
+        if request.insertion_path:  # the search takes a minute or more on a loaded machine
+            timeout = max(timeout, 600.0)
+
         def ask():
             response = self._call(self.planner, request, timeout)
             return (response, None) if response.success else (None, response.message)

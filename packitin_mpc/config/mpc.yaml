@@ -9,6 +9,8 @@ mpc:
     threads: 2                     # derivative and rollout threads
     iterations_per_cycle: 1        # iLQR iterations per published trajectory
     uninformed_physics: false      # the Uninformed Physics baseline: no container objects
+    path_blind: true               # INSERTs that follow an insertion path plan without the
+                                   # container's objects (the path came from their physics)
     held_mode: suction             # how the tool holds the object (as the hardware's): suction
                                    # can let go, so a stalled INSERT's retries keep INSERT's
                                    # weights; rigid: they take weights.yaml's
@@ -38,6 +40,8 @@ mpc:
       stall_progress: 0.005        # m   back to the pre-pack pose and insert again
       retry_tolerance: 0.01        # m, x-y distance to the pre-pack pose that ends a retry's PRE-PACK
       max_retries: 3               # per goal; 0 = never retry (the paper)
+      path_lag: 0.02               # m: a goal's insertion path waits while the held object
+                                   # is further than this from it
     new_placements:                # beyond the paper: a new pose after a stalled INSERT
       max: 0                       # per goal; 0 = keep the goal's pack pose (the paper)
       service: /plan_placement     # asked, asynchronously, from where the objects are now

@@ -58,6 +58,10 @@ class MPCOptions:
     # iteration 0.94-0.99x (bench_mpc, two sittings), and the ROS-free loop packs as many (see
     # the README). 0: the catalogue's condim 4, as the emulator has it.
     contact_condim: int = 3
+    # An INSERT that follows an insertion path plans it without the container's objects: the
+    # path already came from their physics (the search's free bodies), which this model's
+    # cannot reproduce, so it would only argue with it.
+    path_blind: bool = True
 
 
 def is_blocked(plan_cost: float, blocked_cost: float) -> bool:
@@ -241,8 +245,9 @@ class PackingMPC:
         stage = self.task.update(held, elapsed, held_xaxis)
         target = self.task.target(self.options.horizon)
         optimizer = self.optimizer
-        blind = self.blocked and self.task.retries > 0 and stage == INSERT \
-            and not self.options.uninformed_physics
+        blind = (self.blocked and self.task.retries > 0
+                 or self.options.path_blind and self.task.path is not None) \
+            and stage == INSERT and not self.options.uninformed_physics
         if blind:
             if self._blind is None:
                 world = self._world(False)

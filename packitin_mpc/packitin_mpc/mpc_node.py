@@ -325,6 +325,12 @@ class MpcNode(Node):
             max_retries=p("thresholds.max_retries", th.max_retries, "stalled INSERTs retried "
                           "from the pre-pack pose per goal; 0 = never (the paper)", low=0,
                           high=100),
+            path_lag=p("thresholds.path_lag", th.path_lag, "m: a goal's insertion path waits "
+                       "while the held object is further than this from it", low=1e-4,
+                       high=1.0),
+            path_blind=p("path_blind", MPCOptions().path_blind, "an INSERT that follows an "
+                         "insertion path plans without the container's objects (the path "
+                         "came from their physics)"),
             blocked_cost=p("blocked_cost", 0.1, "a goal whose plan_cost is above it is blocked "
                            "(the planner expects the object to stay up at its pose): with a "
                            "rigid hold, the INSERTs that retry after a stall plan without the "
@@ -360,12 +366,13 @@ class MpcNode(Node):
             derivative_interval=int(prm["derivative_interval"]), threads=int(prm["threads"]),
             uninformed_physics=bool(prm["uninformed_physics"]), held_mode=prm["held_mode"],
             iterations_per_cycle=int(prm["iterations_per_cycle"]),
+            path_blind=bool(prm["path_blind"]),
             thresholds=StageThresholds(
                 float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
                 float(prm["base_tolerance"]), float(prm["fine_tune_tolerance"]),
                 float(prm["pre_pack_yaw_tolerance"]), float(prm["stall_time"]),
                 float(prm["stall_progress"]), float(prm["retry_tolerance"]),
-                int(prm["max_retries"])))
+                int(prm["max_retries"]), float(prm["path_lag"])))
         self.weights_file = prm["weights_file"] or default_weights_file()
         self.weights = load_weights(self.weights_file)  # a bad file is a start-up error
         self.catalogue = load_catalogue(prm["catalogue_file"] or None)

@@ -1,12 +1,12 @@
 """A blocked goal (the planner expects the object to stay up at its pose): with a rigid hold,
 the INSERTs that retry after a stall plan without the container's objects; everything else
-plans with them."""
+plans with them, except the INSERTs that follow an insertion path (path_blind)."""
 
 import numpy as np
 import pytest
 
 from packitin_mpc.controller import MeasuredState, MPCOptions, PackingMPC
-from packitin_mpc.task import INSERT, PRE_PACK
+from packitin_mpc.task import INSERT, PRE_PACK, InsertionPath
 from packitin_sim.scene import load_catalogue, upright_scene
 
 PACK = np.array([0.55, 0.0, 0.0625])
@@ -59,4 +59,21 @@ def test_the_uninformed_physics_baseline_has_no_second_model():
     mpc.set_goal(PACK, ["tomato_can"], blocked=True)
     cycle(mpc, INSERT, 1)
     assert not mpc.planning_blind and mpc._blind is None
+    mpc.close()
+
+
+@pytest.mark.parametrize("path_blind", [True, False])
+def test_an_insert_that_follows_a_path_plans_without_the_objects_when_path_blind(path_blind):
+    """The path came from the objects' physics (free bodies) that this model cannot
+    reproduce: with path_blind the INSERT follows it in the model without them."""
+    path = InsertionPath(np.array([0.0, 1.0]), np.array([PACK + [0, 0, 0.12], PACK]),
+                         np.array([[0.0, 0.0, 1.0]] * 2))
+    mpc = PackingMPC(SCENE, MPCOptions(held_mode="rigid", threads=1, path_blind=path_blind))
+    mpc.set_goal(PACK, ["tomato_can"], path=path)
+    assert cycle(mpc, PRE_PACK, 0).stage == PRE_PACK and not mpc.planning_blind
+    plan = cycle(mpc, INSERT, 0)
+    assert plan.stage == INSERT and mpc.planning_blind == path_blind
+    assert np.all(np.isfinite(plan.positions))
+    mpc.set_goal(PACK, ["tomato_can"])  # no path: the objects' model
+    assert cycle(mpc, INSERT, 0).stage == INSERT and not mpc.planning_blind
     mpc.close()

@@ -75,7 +75,7 @@ or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
 #   there too) the ROS-free loop lost 3 more of seeds 0-22, so it is off in INSERT and FINE_TUNE.
 # Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
 # of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
-# graph the same 23 of seeds 0-39 (README, Benchmarks) at twice the mean EE force.
+# graph the same 26 of seeds 0-39 (docs/experiments.md) at twice the mean EE force.
 # - insert_retry_factors ee_force 0, added: every failure of the ROS-free loop on the 100
 #   reachable scenes (`mpc_trials.py --scenes 100 --plan-seed scene --plan-from settled
 #   --free-space reachable`, 88 packed) had stalled its INSERT 3 times at 8-70 N of EE force,

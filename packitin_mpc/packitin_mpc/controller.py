@@ -56,7 +56,7 @@ class MPCOptions:
     # Contact dimensionality in the model: 3, no torsional friction. The objects only translate
     # here, so it had little to resist but the carton's spin; a step in contact is 0.92x, an
     # iteration 0.94-0.99x (bench_mpc, two sittings), and the ROS-free loop packs as many (see
-    # the README). 0: the catalogue's condim 4, as the emulator has it.
+    # docs/experiments.md). 0: the catalogue's condim 4, as the emulator has it.
     contact_condim: int = 3
     # An INSERT that follows an insertion path plans it without the container's objects: the
     # path already came from their physics (the search's free bodies), which this model's

@@ -28,7 +28,8 @@ def test_a_scene_without_a_free_place_is_packed_by_following_the_insertion_path(
     with PlacementPlanner(scene) as planner:
         placement = planner.plan(poses, seed=SEED)
     assert placement.collision_objects  # the pose overlaps objects that must be pushed
-    with InsertionSearch(scene, InsertionSettings(seed=SEED)) as search:
+    # A smaller search than the default (96 x 6), still one that finds this way in.
+    with InsertionSearch(scene, InsertionSettings(samples=48, iterations=4, seed=SEED)) as search:
         motion = search.search(poses, placement.pack_pos, placement.pack_quat)
     path = InsertionPath(motion.times, motion.object_positions, motion.object_zaxes)
     mpc = PackingMPC(scene, MPCOptions(held_mode="rigid"))

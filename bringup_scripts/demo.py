@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -83,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides.setdefault("hardware", {})["scene_seed"] = args.seed
     if args.seed < 0:
         fail("--seed must be >= 0", 2)
+    if not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        fail(f"--time-limit must be a finite number of seconds > 0, got {args.time_limit}", 2)
 
     out = args.out.resolve()
     bag = out / "bag"

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -509,8 +510,11 @@ def parse_args(argv):
     parser.add_argument("--resume", action="store_true",
                         help="keep the finished trials in --out and run only the others")
     args = parser.parse_args(argv)
-    if args.scenes < 1 or args.workers < 1 or args.seed < 0 or args.time_limit <= 0:
-        raise BenchmarkError("--scenes and --workers must be >= 1, --seed >= 0, --time-limit > 0")
+    if args.scenes < 1 or args.workers < 1 or args.seed < 0 \
+            or not math.isfinite(args.time_limit) or args.time_limit <= 0 \
+            or not math.isfinite(args.trial_timeout) or args.trial_timeout <= 0:
+        raise BenchmarkError("--scenes and --workers must be >= 1, --seed >= 0, --time-limit "
+                             "and --trial-timeout finite and > 0")
     unknown = [m for m in args.methods if m not in trial_lib.METHODS]
     if unknown:
         raise BenchmarkError(f"unknown methods {unknown}; known: {list(trial_lib.METHODS)}")

@@ -151,6 +151,12 @@ def test_bad_arguments_exit_with_one_line(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "unknown methods" in proc.stderr
+    for limit in ("nan", "inf", "-1"):
+        proc = subprocess.run([sys.executable, str(SCRIPT), "--time-limit", limit, "--out",
+                               str(tmp_path / "run")], env=ros_isolation.isolated_ros_env(),
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0, proc.stderr
+        assert "--time-limit" in proc.stderr and not (tmp_path / "run").exists()
 
 
 def test_the_mpc_is_told_how_each_profiles_tool_holds_the_object():

@@ -67,3 +67,12 @@ def test_the_bag_alone_gives_the_same_outcome_and_a_video(demo_run, tmp_path):
     timeline = bag_analysis.read_timeline(out / "bag")
     assert meta["size"] == (160, 120)
     assert frames == pytest.approx((timeline.end - timeline.start) * 4.0, abs=2)
+
+
+@pytest.mark.parametrize("limit", ["nan", "0", "-3"])
+def test_a_bad_time_limit_exits_with_one_line_and_starts_nothing(tmp_path, limit):
+    out = tmp_path / "demo"
+    proc = _run([str(SCRIPTS / "demo.py"), "--out", str(out), "--time-limit", limit], timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and "--time-limit" in proc.stderr
+    assert not out.exists()

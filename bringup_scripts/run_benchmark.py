@@ -261,7 +261,8 @@ class Worker:
         name = f"{t.method}_{t.seed:06d}"
         try:
             runner.reset_to_file(t.scene_file)
-            images["before"] = self._render(runner, f"{name}_before.png")
+            if before := self._render(runner, f"{name}_before.png"):
+                images["before"] = before
             if self.args.bags:
                 bag = self.args.out / "bags" / name
                 self._start_recorder(processes, bag, t)
@@ -276,9 +277,10 @@ class Worker:
         if result["outcome"] == "success":  # pictures are for the failures
             for image in images.values():
                 (self.args.out / image).unlink(missing_ok=True)
-        elif images.get("before"):
-            images["after"] = self._render(runner, f"{name}_after.png")
-            result["images"] = {k: v for k, v in images.items() if v}
+        elif images:
+            if after := self._render(runner, f"{name}_after.png"):
+                images["after"] = after
+            result["images"] = images
         result.update(trial=t.index, worker=self.number, scene_file=t.scene_file.name,
                       trial_wall_time=time.monotonic() - started)
         if bag is not None:

@@ -160,7 +160,6 @@ class PlannerNode(Node):
         self._planners: dict[str, PlacementPlanner] = {}
         self._search: InsertionSearch | None = None  # of self._search_scene, built on use
         self._search_scene: Scene | None = None
-        self._planned_from: tuple[Scene, ObjectStateArray] | None = None
         self._rollout = mujoco.rollout.Rollout(nthread=int(self.params["threads"]))
 
         planning = MutuallyExclusiveCallbackGroup()  # one plan at a time: planners are stateful
@@ -267,7 +266,7 @@ class PlannerNode(Node):
     def _on_plan(self, request: PlanPlacement.Request, response: PlanPlacement.Response):
         start = time.perf_counter()
         try:
-            result, planner, frame_id, scene_id = self._plan(request)
+            result, planner, scene, state = self._plan(request)
         except PlanningInputError as error:
             response.success, response.message = False, str(error)
             self.get_logger().warn(f"plan refused: {error}")
@@ -278,7 +277,7 @@ class PlannerNode(Node):
             self.get_logger().error(f"{response.message}\n{traceback.format_exc()}")
             return response
         response.success = True
-        response.pack_pose.header.frame_id = frame_id
+        response.pack_pose.header.frame_id = state.header.frame_id or DEFAULT_FRAME
         response.pack_pose.header.stamp = self.get_clock().now().to_msg()
         response.pack_pose.pose = to_pose(result.pack_pos, result.pack_quat)
         response.collision_objects = list(result.collision_objects)
@@ -286,7 +285,7 @@ class PlannerNode(Node):
         response.samples_evaluated = result.samples_evaluated
         if request.insertion_path:
             try:
-                motion = self._search_insertion(result, request)
+                motion = self._search_insertion(result, request, scene, state)
             except Exception as error:  # noqa: BLE001 - a pose without a path is still a plan
                 result.notes.append(f"no insertion path: {type(error).__name__}: {error}")
                 self.get_logger().error(f"insertion search failed\n{traceback.format_exc()}")
@@ -300,7 +299,7 @@ class PlannerNode(Node):
         response.planning_time = time.perf_counter() - start
         # The scene planned in, not the planner's: a planner built for an earlier scene of the
         # same geometry is kept (its model holds), and its scene's id is that scene's.
-        response.scene_id = scene_id
+        response.scene_id = scene.scene_id
         response.message = _summary(result)
         self.get_logger().info(f"{response.message} in {response.planning_time * 1e3:.0f} ms")
         if self.params["markers"]:
@@ -312,8 +311,8 @@ class PlannerNode(Node):
         return response
 
     def _plan(self, request: PlanPlacement.Request):
-        """(result, the planner that made it, frame id, scene id); PlanningInputError on bad
-        input."""
+        """(result, the planner that made it, the scene and the object states it planned in);
+        PlanningInputError on bad input."""
         strategy = STRATEGY_NAMES.get(request.strategy)
         if strategy is None:
             raise PlanningInputError(
@@ -340,7 +339,6 @@ class PlannerNode(Node):
                 f"{scene.scene_id!r}: a newer /scene may be on its way, ask again")
         planner = self._planner_for(scene, request.object_name or scene.object_to_pack)
         planner.settings = settings
-        self._planned_from = (scene, state)  # for the insertion search that may follow
         result = planner.plan(
             poses_from_states(state),
             num_samples=int(request.num_samples) or None,  # 0 = the node's default
@@ -350,7 +348,7 @@ class PlannerNode(Node):
         result.notes.append(f"from the object states of t={from_time(state.header.stamp):.3f} s")
         if age > 1.0:
             result.notes.append(f"planned from a state received {age:.1f} s ago")
-        return result, planner, state.header.frame_id or DEFAULT_FRAME, scene.scene_id
+        return result, planner, scene, state
 
     @staticmethod
     def _insertion_settings(values: dict) -> InsertionSettings:
@@ -361,11 +359,10 @@ class PlannerNode(Node):
             force_limit=float(values["insertion_force_limit"]),
             duration=float(values["insertion_duration"]), threads=int(values["threads"]))
 
-    def _search_insertion(self, result: PlacementResult,
-                          request: PlanPlacement.Request) -> InsertionMotion:
+    def _search_insertion(self, result: PlacementResult, request: PlanPlacement.Request,
+                          scene: Scene, state: ObjectStateArray) -> InsertionMotion:
         """A force-limited insertion into the planned pose, from the poses it planned from
         (called in the planning group only: one search at a time)."""
-        scene, state = self._planned_from
         with self._lock:
             params = dict(self.params)
         if (request.object_name or scene.object_to_pack) != scene.object_to_pack:

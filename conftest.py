@@ -31,7 +31,7 @@ import rclpy  # noqa: E402
 from rclpy._rclpy_pybind11 import RCLError  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 
-from packitin_sim.ros_util import call_service  # noqa: E402
+from packitin_core.ros_util import call_service  # noqa: E402
 
 
 class InProcessGraph:

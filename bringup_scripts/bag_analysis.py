@@ -61,8 +61,8 @@ def read_timeline(bag: Path | str) -> RunTimeline:
     from replay import open_bag
     from rosbags.rosbag2 import Reader
 
-    from packitin_sim import panda
-    from packitin_sim.scene_msg import poses_from_states
+    from packitin_core import panda
+    from packitin_core.messages import poses_from_states
 
     typestore = make_typestore()
     scene, statuses, estimates = None, [], []
@@ -123,8 +123,8 @@ class SceneRenderer:
     def __init__(self, scene_msg, width: int, height: int):
         import mujoco
 
-        from packitin_sim.scene_msg import scene_from_description
-        from packitin_sim.world import World, WorldOptions
+        from packitin_core.messages import scene_from_description
+        from packitin_core.world import World, WorldOptions
 
         # The held object on a free joint (suction mode) so that its recorded pose is shown.
         self.world = World(scene_from_description(scene_msg), WorldOptions(held_mode="suction"))
@@ -154,7 +154,7 @@ class SceneRenderer:
         Shadows cost about five times the rest of a frame in software rendering."""
         import mujoco
 
-        from packitin_sim import panda
+        from packitin_core import panda
 
         if camera not in self.renderers:
             self.renderers[camera] = mujoco.Renderer(self.model, self.height, self.width)

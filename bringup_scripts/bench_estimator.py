@@ -34,11 +34,11 @@ ros_isolation.isolate_this_process()
 
 import numpy as np  # noqa: E402
 
-from packitin_estimator.episodes import PushingEpisode  # noqa: E402
+from packitin_core.world import PUMP_HOLDING  # noqa: E402
 from packitin_estimator.physics_estimator import EstimatorConfig, PhysicsEstimator  # noqa: E402
-from packitin_sim.emulator import PUMP_HOLDING  # noqa: E402
 from packitin_sim.mocap import default_camera_positions  # noqa: E402
-from packitin_sim.scene import SceneGenerationError, generate_scene  # noqa: E402
+from packitin_sim.pushing_episodes import PushingEpisode  # noqa: E402
+from packitin_sim.scene_generator import SceneGenerationError, generate_scene  # noqa: E402
 
 
 def run_episode(seed: int, args) -> dict:

@@ -42,13 +42,14 @@ import mujoco.rollout  # noqa: E402
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 
+from packitin_core.catalogue import add_object  # noqa: E402
+from packitin_core.scene import build_scene_spec  # noqa: E402
 from packitin_planner.placement import (  # noqa: E402
     ROLLOUT_CHUNK_SIZE,
     PlacementPlanner,
     PlannerSettings,
 )
-from packitin_sim.catalogue import add_object  # noqa: E402
-from packitin_sim.scene import build_scene_spec, generate_scene  # noqa: E402
+from packitin_sim.scene_generator import generate_scene  # noqa: E402
 
 GOAL_PLAN_S = 0.2
 GOAL_RATIO = 1.2
@@ -70,9 +71,9 @@ def service_times(scene, planner: PlacementPlanner, repeats: int, threads: int,
                   log_dir: Path) -> list[float]:
     """Round trips of /plan_placement to the node as a process, planning from a state that this
     script publishes on /estimator/objects."""
+    from packitin_core.ros_util import set_pose
     from packitin_msgs.msg import ObjectState, ObjectStateArray
     from packitin_msgs.srv import PlanPlacement
-    from packitin_sim.ros_util import set_pose
 
     log_dir.mkdir(parents=True, exist_ok=True)
     scene_file = scene.save(log_dir / "scene.yaml")

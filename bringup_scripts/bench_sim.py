@@ -29,9 +29,9 @@ import mujoco  # noqa: E402
 import rclpy  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
+from packitin_core.world import World, WorldOptions  # noqa: E402
 from packitin_sim.emulator import Emulator  # noqa: E402
-from packitin_sim.scene import generate_scene  # noqa: E402
-from packitin_sim.world import World, WorldOptions  # noqa: E402
+from packitin_sim.scene_generator import generate_scene  # noqa: E402
 
 
 def raw_physics_rtf(world: World, seconds: float) -> float:

@@ -11,7 +11,7 @@ set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$repo/.venv"
 stamps="$venv/.packitin-stamps"
-python_packages=(packitin_sim packitin_planner packitin_mpc packitin_estimator packitin_franka_bridge)
+python_packages=(packitin_core packitin_sim packitin_planner packitin_mpc packitin_estimator packitin_franka_bridge)
 
 die() { echo "bootstrap: $*" >&2; exit 1; }
 

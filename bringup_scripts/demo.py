@@ -50,8 +50,8 @@ def parse_args(argv):
     parser.add_argument("--method", default="packitin",
                         help="packitin | uninformed_physics | uninformed_pose")
     parser.add_argument("--free-space", choices=("reduced", "reachable", "none", "any"),
-                        help="the kind of scene of --seed (packitin_sim.scene.GeneratorSettings;"
-                             " default: the hardware's own, reduced)")
+                        help="the kind of scene of --seed (packitin_sim.scene_generator."
+                             "GeneratorSettings; default: the hardware's own, reduced)")
     parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
     parser.add_argument("--realtime", action="store_true",
                         help="physics paced by the wall clock, not waiting for the MPC (the "
@@ -96,7 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     scene_file = None
     if args.free_space:
-        from packitin_sim.scene import GeneratorSettings, SceneGenerationError, generate_scene
+        from packitin_sim.scene_generator import (
+            GeneratorSettings,
+            SceneGenerationError,
+            generate_scene,
+        )
 
         try:
             scene_file = generate_scene(args.seed, settings=GeneratorSettings(

@@ -93,9 +93,9 @@ def settled_scene(seed: int, free_space: str):
     """The generated scene and its objects' poses after a trial's settling burst."""
     from trial import TrialRunner
 
+    from packitin_core.world import World, WorldOptions
     from packitin_sim.emulator import ControllerConfig, Emulator
-    from packitin_sim.scene import GeneratorSettings, generate_scene
-    from packitin_sim.world import World, WorldOptions
+    from packitin_sim.scene_generator import GeneratorSettings, generate_scene
 
     scene = generate_scene(seed, settings=GeneratorSettings(free_space=free_space))
     world = World(scene, WorldOptions(held_mode="rigid"))

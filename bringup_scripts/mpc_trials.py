@@ -23,12 +23,13 @@ cores about 0.14 s.
 lockstep hardware without its controller.command_delay). --objects estimator: the MPC gets
 the object states from mocap frames through the physics estimator, as in the graph.
 
---free-space: the scenes' kind (packitin_sim.scene.GeneratorSettings); reduced by default, as
-the loop's earlier figures were measured; run_benchmark.py runs `any` scenes by default.
+--free-space: the scenes' kind (packitin_sim.scene_generator.GeneratorSettings); reduced by
+default, as the loop's earlier figures were measured; run_benchmark.py runs `any` scenes by
+default.
 
 --insertion-path: before the goal, search a force-limited insertion into the planned pose
 (packitin_planner.insertion, from the poses the planner saw) and have each INSERT follow the
-held object's path it found (packitin_mpc.task.InsertionPath, the weights' path residual).
+held object's path it found (packitin_core.paths.InsertionPath, the weights' path residual).
 
 --replans N: after an INSERT stalls, plan the placement again from where the objects are now
 and go for that goal instead (at most N times a scene; the MPC node's new_placements.max).
@@ -56,15 +57,14 @@ ros_isolation.isolate_this_process()
 import numpy as np  # noqa: E402
 from trial import TrialRunner  # noqa: E402  (ROS-free to import)
 
+from packitin_core.world import World, WorldOptions  # noqa: E402
 from packitin_estimator.physics_estimator import PhysicsEstimator  # noqa: E402
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC, is_blocked  # noqa: E402
 from packitin_mpc.costs import load_weights  # noqa: E402
-from packitin_mpc.task import InsertionPath  # noqa: E402
 from packitin_planner.insertion import InsertionSearch, InsertionSettings  # noqa: E402
 from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate  # noqa: E402
-from packitin_sim.scene import GeneratorSettings, generate_scene  # noqa: E402
-from packitin_sim.world import World, WorldOptions  # noqa: E402
+from packitin_sim.scene_generator import GeneratorSettings, generate_scene  # noqa: E402
 
 try:
     from tqdm import tqdm  # noqa: E402
@@ -196,7 +196,7 @@ def run_scene(job: dict) -> dict:
             with InsertionSearch(scene, insertion_settings(job["insertion_set"], job["threads"],
                                                            seed)) as search:
                 motion = search.search(poses, placement.pack_pos, placement.pack_quat)
-            path = InsertionPath(motion.times, motion.object_positions, motion.object_zaxes)
+            path = motion.path()
             searched = {"path_reached": motion.reached_base,
                         "path_search_s": round(motion.search_time, 1)}
 

@@ -554,7 +554,7 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from packitin_sim.ros_util import spin_until_shutdown
+    from packitin_core.ros_util import spin_until_shutdown
 
     custom = {"code_version": code_version(), **parse_custom(args.custom)}
     bag = BagRecorder(args.out, custom_data=custom)

@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    from packitin_sim.ros_util import spin_until_shutdown
+    from packitin_core.ros_util import spin_until_shutdown
 
     make_typestore()  # fail early if the project's types cannot be loaded
     rclpy.init()

@@ -10,8 +10,8 @@
 The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
 skipped) and saved into DIR/scenes_<free space>, so every method packs exactly the same scenes.
 Each scene's free place (whether the carton fits upright anywhere without touching, and where
-the tool can set it down: packitin_sim.scene.free_place_flags) goes into its trials' results,
-and results.md splits each method's success by it.
+the tool can set it down: packitin_sim.scene_generator.free_place_flags) goes into its trials'
+results, and results.md splits each method's success by it.
 Each worker runs the whole graph as processes in a ROS domain of its own, one graph per method
 (the Uninformed Physics MPC is chosen at start-up), and resets the hardware to each of its
 scenes in turn; trial i goes to worker i mod --workers, in a fixed order, so that a seed and a
@@ -88,10 +88,10 @@ class Trial:
 def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True,
                 free_space: str = "any") -> list:
     """(seed, file) of the first `count` seeds from first_seed whose scenes can be made, with
-    the generator's free_space setting (packitin_sim.scene.GeneratorSettings)."""
+    the generator's free_space setting (packitin_sim.scene_generator.GeneratorSettings)."""
     from tqdm import tqdm
 
-    from packitin_sim.scene import GeneratorSettings, SceneGenerationError, generate_scene
+    from packitin_sim.scene_generator import GeneratorSettings, SceneGenerationError, generate_scene
 
     settings = GeneratorSettings(free_space=free_space)
 
@@ -120,7 +120,8 @@ FREE_PLACE_FILE = "free_place.json"
 def free_places(scenes, folder: Path) -> dict[int, dict]:
     """seed -> free_place_flags of each scene, kept in folder/free_place.json by file name
     (the scenes are fixed by their seed, so a later run reuses them)."""
-    from packitin_sim.scene import Scene, free_place_flags
+    from packitin_core.scene import Scene
+    from packitin_sim.scene_generator import free_place_flags
 
     path = folder / FREE_PLACE_FILE
     try:

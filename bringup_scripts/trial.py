@@ -140,11 +140,11 @@ class TrialRunner:
         from rclpy.executors import SingleThreadedExecutor
         from std_srvs.srv import SetBool
 
+        from packitin_core.ros_util import LATCHED
+        from packitin_core.ros_util import ThreadSafeActionClient as ActionClient
         from packitin_msgs.action import PackObject
         from packitin_msgs.msg import ObjectStateArray, SceneDescription, TaskStatus
         from packitin_msgs.srv import PlanPlacement, RenderImage, ResetScene, StepSimulation
-        from packitin_sim.ros_util import LATCHED
-        from packitin_sim.ros_util import ThreadSafeActionClient as ActionClient
 
         self.node = rclpy.create_node(name, context=context)
         self.executor = SingleThreadedExecutor(context=self.node.context)
@@ -189,7 +189,7 @@ class TrialRunner:
     # ---- inputs ----------------------------------------------------------------------------
     @staticmethod
     def _poses(msg):
-        from packitin_sim.scene_msg import poses_from_states
+        from packitin_core.messages import poses_from_states
 
         return poses_from_states(msg)
 
@@ -240,7 +240,7 @@ class TrialRunner:
             time.sleep(0.02)
 
     def _call(self, client, request, timeout: float):
-        from packitin_sim.ros_util import call_service
+        from packitin_core.ros_util import call_service
 
         try:
             return call_service(client, request, timeout)

@@ -3,12 +3,13 @@
 <package format="3">
   <name>packitin_sim</name>
   <version>0.1.0</version>
-  <description>MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system; scene and world-model building reused by the other packages.</description>
+  <description>MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system, and the scene generator.</description>
   <maintainer email="maintainers@packitin.dev">PackItIn maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>packitin_msgs</exec_depend>
+  <exec_depend>packitin_core</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>

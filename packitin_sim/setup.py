@@ -9,7 +9,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", ["config/catalogue.yaml", "config/hardware.yaml"]),
+        ("share/" + package_name + "/config", ["config/hardware.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -17,8 +17,7 @@ setup(
     maintainer_email="maintainers@packitin.dev",
     description=(
         "MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack "
-        "mocap system; scene and world-model building reused by the other "
-        "packages."
+        "mocap system, and the scene generator."
     ),
     license="Apache-2.0",
     entry_points={

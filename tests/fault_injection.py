@@ -31,11 +31,11 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory
 
+from packitin_core.ros_util import LATCHED, ThreadSafeActionClient, from_time
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, RobotStatus, TaskStatus
 from packitin_msgs.srv import PlanPlacement, ResetScene
-from packitin_sim.ros_util import LATCHED, ThreadSafeActionClient, from_time
-from packitin_sim.scene import generate_scene
+from packitin_sim.scene_generator import generate_scene
 
 from conftest import ProcessGraph
 

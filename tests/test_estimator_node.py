@@ -22,7 +22,10 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 import ros_isolation
-from packitin_estimator.episodes import joint_trajectory, standing_scene
+from packitin_core import panda
+from packitin_core.messages import scene_description
+from packitin_core.ros_util import LATCHED, set_pose, to_time
+from packitin_core.world import World, WorldOptions
 from packitin_estimator.estimator_node import EstimatorNode
 from packitin_estimator.physics_estimator import EstimatorConfig
 from packitin_msgs.msg import (
@@ -33,10 +36,8 @@ from packitin_msgs.msg import (
     PumpState,
     SceneDescription,
 )
-from packitin_sim import panda
 from packitin_sim.hardware_node import HardwareNode
-from packitin_sim.ros_util import LATCHED, scene_description, set_pose, to_time
-from packitin_sim.world import World, WorldOptions
+from packitin_sim.pushing_episodes import joint_trajectory, standing_scene
 
 NAMES = list(panda.JOINT_NAMES)
 ESTIMATOR_EXE = str(Path(sys.executable).parent / "packitin_estimator")

@@ -27,6 +27,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from packitin_core import panda
+from packitin_core.messages import scene_description
+from packitin_core.ros_util import call_service, to_time
 from packitin_msgs.msg import (
     MocapBody,
     MocapFrame,
@@ -38,9 +41,7 @@ from packitin_msgs.msg import (
     SceneDescription,
 )
 from packitin_msgs.srv import PlanPlacement, ResetScene
-from packitin_sim import panda
-from packitin_sim.ros_util import call_service, scene_description, to_time
-from packitin_sim.scene import generate_scene
+from packitin_sim.scene_generator import generate_scene
 
 NAMES = list(panda.JOINT_NAMES)
 SCENE = generate_scene(SCENE_SEED)

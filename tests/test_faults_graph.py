@@ -30,9 +30,9 @@ from planner_answers import uniform_samples
 from rosbags.rosbag2 import Reader
 from ruamel.yaml import YAML
 
+from packitin_core import panda
+from packitin_core.ros_util import call_service
 from packitin_msgs.msg import ObjectState, RobotStatus, TaskStatus
-from packitin_sim import panda
-from packitin_sim.ros_util import call_service
 
 SCRIPTS = Path(__file__).resolve().parent.parent / "bringup_scripts"
 sys.path.insert(0, str(SCRIPTS))

@@ -17,14 +17,14 @@ from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from packitin_core import panda
+from packitin_core.catalogue import ObjectSpec, load_catalogue
+from packitin_core.ros_util import to_time
+from packitin_core.scene import upright_scene
+from packitin_core.world import World, WorldOptions
 from packitin_msgs.msg import RobotStatus, TaskStatus
 from packitin_msgs.srv import PlanPlacement, ResetScene
-from packitin_sim import panda
-from packitin_sim.catalogue import ObjectSpec, load_catalogue
 from packitin_sim.hardware_node import HardwareNode
-from packitin_sim.ros_util import to_time
-from packitin_sim.scene import upright_scene
-from packitin_sim.world import World, WorldOptions
 
 NAMES = list(panda.JOINT_NAMES)
 HOME = panda.HOME_QPOS

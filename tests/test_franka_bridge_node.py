@@ -18,7 +18,8 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from packitin_estimator.episodes import standing_scene
+from packitin_core import panda
+from packitin_core.ros_util import LATCHED, from_time, set_pose, to_time
 from packitin_estimator.estimator_node import EstimatorNode
 from packitin_franka_bridge.bridge_node import FrankaBridgeNode
 from packitin_franka_bridge.mocap_relay import Transform
@@ -31,8 +32,7 @@ from packitin_msgs.msg import (
     SceneDescription,
 )
 from packitin_msgs.srv import SetPump
-from packitin_sim import panda
-from packitin_sim.ros_util import LATCHED, from_time, set_pose, to_time
+from packitin_sim.pushing_episodes import standing_scene
 
 OURS = list(panda.JOINT_NAMES)
 FR3 = [f"fr3_joint{i}" for i in range(1, 8)]

@@ -19,9 +19,9 @@ from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 import ros_isolation
+from packitin_core import panda
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, PumpState, RobotStatus, SceneDescription
 from packitin_msgs.srv import RenderImage, ResetScene, SetPump, SetSpeedFactor, StepSimulation
-from packitin_sim import panda
 from packitin_sim.hardware_node import HardwareNode
 
 NAMES = list(panda.JOINT_NAMES)

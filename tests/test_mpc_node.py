@@ -23,8 +23,19 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 import ros_isolation
+from packitin_core import panda
+from packitin_core.catalogue import load_catalogue
+from packitin_core.messages import insertion_path_from_msg, scene_description
+from packitin_core.ros_util import (
+    LATCHED,
+    ThreadSafeActionClient,
+    from_time,
+    set_pose,
+    set_stamp,
+)
+from packitin_core.scene import PlacedObject, upright_scene
 from packitin_mpc.controller import MPCOptions
-from packitin_mpc.mpc_node import MpcNode, insertion_path, pack_target
+from packitin_mpc.mpc_node import MpcNode, pack_target
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
     InsertionPath,
@@ -36,18 +47,7 @@ from packitin_msgs.msg import (
     SceneDescription,
     TaskStatus,
 )
-from packitin_sim import panda
-from packitin_sim.catalogue import load_catalogue
 from packitin_sim.hardware_node import HardwareNode
-from packitin_sim.ros_util import (
-    LATCHED,
-    ThreadSafeActionClient,
-    from_time,
-    scene_description,
-    set_pose,
-    set_stamp,
-)
-from packitin_sim.scene import PlacedObject, upright_scene
 
 # One tuna can in the crate's far corner; the carton goes to the opposite side: free space.
 SCENE = upright_scene([(load_catalogue().get("tuna_can"), (0.62, 0.08))], scene_id="one_can")
@@ -441,8 +441,8 @@ def test_bad_states_at_a_new_goal_hold_the_arm_where_it_is_not_where_the_last_go
     """The hold for bad states is at the goal's own last good position: after a reset (the
     arm back at home) a goal whose first states are bad holds at home, where the arm is, and
     not where the previous goal left it (that hold once sent the arm across the scene)."""
+    from packitin_core.ros_util import call_service
     from packitin_msgs.srv import ResetScene
-    from packitin_sim.ros_util import call_service
 
     graph = in_process_graph
     hardware = start_hardware(graph, tmp_path)
@@ -539,8 +539,8 @@ def test_a_goal_follows_its_insertion_path_and_a_broken_one_is_rejected(in_proce
 
 
 def test_an_empty_insertion_path_is_none_and_a_full_one_keeps_its_points():
-    assert insertion_path(InsertionPath()) is None
-    path = insertion_path(straight_path(0.1, n=3))
+    assert insertion_path_from_msg(InsertionPath()) is None
+    path = insertion_path_from_msg(straight_path(0.1, n=3))
     np.testing.assert_allclose(path.times, [0.0, 1.0, 2.0])
     np.testing.assert_allclose(path.positions[:, 2], PACK[2] + np.array([0.1, 0.05, 0.0]))
     np.testing.assert_allclose(path.zaxes, [[0, 0, 1]] * 3)

@@ -16,11 +16,12 @@ from planner_answers import uniform_samples
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker, MarkerArray
 
+from packitin_core.messages import scene_description
+from packitin_core.ros_util import LATCHED, from_pose, set_pose
 from packitin_msgs.msg import ObjectState, ObjectStateArray, SceneDescription
 from packitin_msgs.srv import PlanPlacement
 from packitin_planner.planner_node import PlannerNode
-from packitin_sim.ros_util import LATCHED, from_pose, scene_description, set_pose
-from packitin_sim.scene import GeneratorSettings, generate_scene
+from packitin_sim.scene_generator import GeneratorSettings, generate_scene
 
 # A full container (no collision-free placement): G is never empty.
 SCENE = generate_scene(0, settings=GeneratorSettings(free_space="none"))

@@ -19,8 +19,8 @@ from ruamel.yaml import YAML
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from packitin_core.ros_util import LATCHED
 from packitin_msgs.msg import SceneDescription
-from packitin_sim.ros_util import LATCHED
 
 SCRIPTS = Path(__file__).resolve().parent.parent / "bringup_scripts"
 RECORDER = SCRIPTS / "recorder.py"

@@ -1,4 +1,4 @@
-"""packitin_sim.ros_util on real DDS: LatchedSubscription makes its reader again while nothing
+"""packitin_core.ros_util on real DDS: LatchedSubscription makes its reader again while nothing
 has arrived, and is a plain subscription once a message has; run_node ends cleanly on Ctrl-C."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import time
 
 from std_msgs.msg import String
 
-from packitin_sim.ros_util import LATCHED, LatchedSubscription
+from packitin_core.ros_util import LATCHED, LatchedSubscription
 
 TOPIC = "/latched_subscription_test"
 
@@ -73,7 +73,7 @@ def test_a_sample_delivered_before_the_retry_timer_exists_is_taken(in_process_gr
 _FLOODED_NODE = """
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from packitin_sim.ros_util import run_node
+from packitin_core.ros_util import run_node
 
 class Flooded(Node):
     def __init__(self):

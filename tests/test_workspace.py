@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGES = ["packitin_msgs", "packitin_sim", "packitin_planner", "packitin_mpc",
+PACKAGES = ["packitin_msgs", "packitin_core", "packitin_sim", "packitin_planner", "packitin_mpc",
             "packitin_estimator", "packitin_franka_bridge"]
 
 

@@ -45,6 +45,20 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
+from packitin_core import panda
+from packitin_core.catalogue import load_catalogue
+from packitin_core.messages import scene_from_description
+from packitin_core.ros_util import (
+    SENSOR,
+    LatchedSubscription,
+    declare,
+    declare_pose_topics,
+    from_time,
+    run_node,
+    set_pose,
+    set_stamp,
+    set_xyz,
+)
 from packitin_estimator.physics_estimator import (
     OBSERVED,
     EstimatorConfig,
@@ -58,20 +72,6 @@ from packitin_msgs.msg import (
     PumpState,
     SceneDescription,
 )
-from packitin_sim import panda
-from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import (
-    SENSOR,
-    LatchedSubscription,
-    declare,
-    declare_pose_topics,
-    from_time,
-    run_node,
-    set_pose,
-    set_stamp,
-    set_xyz,
-)
-from packitin_sim.scene_msg import scene_from_description
 
 # Sensor streams: best effort is compatible with reliable and best-effort publishers alike
 WORLD_FRAME = "world"

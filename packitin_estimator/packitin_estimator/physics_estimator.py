@@ -61,9 +61,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from packitin_sim.mocap import PoseError, check_pose
-from packitin_sim.scene import Scene
-from packitin_sim.world import World, WorldOptions
+from packitin_core.poses import PoseError, check_pose
+from packitin_core.scene import Scene
+from packitin_core.world import World, WorldOptions
 
 OBSERVED, PREDICTED = "observed", "predicted"
 

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from packitin_estimator.episodes import PushingEpisode, standing_scene
+from packitin_core import panda
 from packitin_estimator.physics_estimator import (
     OBSERVED,
     PREDICTED,
@@ -14,8 +14,8 @@ from packitin_estimator.physics_estimator import (
     InputError,
     PhysicsEstimator,
 )
-from packitin_sim import panda
-from packitin_sim.scene import generate_scene
+from packitin_sim.pushing_episodes import PushingEpisode, standing_scene
+from packitin_sim.scene_generator import generate_scene
 
 TUNA_AT = (0.58, 0.0)
 SOUP_AT = (0.50, 0.09)

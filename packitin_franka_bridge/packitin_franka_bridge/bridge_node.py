@@ -40,6 +40,22 @@ from std_msgs.msg import Bool, Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from packitin_core import panda
+from packitin_core.messages import scene_description
+from packitin_core.poses import PoseError
+from packitin_core.ros_util import (
+    LATCHED,
+    SENSOR,
+    declare,
+    declare_pose_topics,
+    from_pose,
+    from_time,
+    run_node,
+    set_pose,
+    set_stamp,
+    set_xyz,
+    to_time,
+)
 from packitin_franka_bridge.commands import (
     BridgeInputError,
     CheckConfig,
@@ -56,22 +72,6 @@ from packitin_franka_bridge.mocap_relay import MocapRelay, Transform
 from packitin_franka_bridge.pump import COMMAND_NAMES, DROP_OFF, STOP, VACUUM, PumpTracker
 from packitin_msgs.msg import MocapBody, MocapFrame, PumpState, RobotStatus, SceneDescription
 from packitin_msgs.srv import SetPump
-from packitin_sim import panda
-from packitin_sim.mocap import PoseError
-from packitin_sim.ros_util import (
-    LATCHED,
-    SENSOR,
-    declare,
-    declare_pose_topics,
-    from_pose,
-    from_time,
-    run_node,
-    scene_description,
-    set_pose,
-    set_stamp,
-    set_xyz,
-    to_time,
-)
 
 BACKENDS = ("trigger", "set_bool", "none")
 # Exceptions a malformed message can raise in conversion; anything else is a bug.
@@ -290,7 +290,7 @@ class FrankaBridgeNode(Node):
     @staticmethod
     def _load_scene(path: str):
         """A bad file is a start-up error (run_node: one line, exit 2)."""
-        from packitin_sim.scene import Scene
+        from packitin_core.scene import Scene
 
         try:
             return Scene.load(path)

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from packitin_sim import panda
-from packitin_sim.controller import JointTrajectory, TrajectoryError, make_trajectory
+from packitin_core import panda
+from packitin_core.tracking import JointTrajectory, TrajectoryError, make_trajectory
 
 OUR_JOINTS: tuple[str, ...] = tuple(panda.JOINT_NAMES)
 
@@ -128,7 +128,7 @@ def arm_state(names_map: JointNameMap, names, positions, velocities, efforts) ->
 
 
 class GravityModel:
-    """Gravity torques of the Panda with its pump tool (packitin_sim.panda): MuJoCo's bias
+    """Gravity torques of the Panda with its pump tool (packitin_core.panda): MuJoCo's bias
     force at zero velocity. The tool counts as the load configured on the robot."""
 
     def __init__(self):

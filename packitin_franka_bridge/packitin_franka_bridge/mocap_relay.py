@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from packitin_sim.mocap import PoseError, check_pose
+from packitin_core.poses import PoseError, check_pose
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 

@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from packitin_core import panda
 from packitin_franka_bridge.commands import (
     OUR_JOINTS,
     BridgeInputError,
@@ -21,7 +22,6 @@ from packitin_franka_bridge.commands import (
     describe,
     stop_command,
 )
-from packitin_sim import panda
 
 HOME = panda.HOME_QPOS
 LIMITS = Limits()

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from packitin_core.poses import PoseError
 from packitin_franka_bridge.mocap_relay import MocapRelay, Transform
 from packitin_franka_bridge.pump import DROP_OFF, STOP, VACUUM, PumpTracker
 from packitin_msgs.msg import PumpState
-from packitin_sim.mocap import PoseError
 
 UNIT = [1.0, 0.0, 0.0, 0.0]
 YAW_90 = [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)]  # +90 deg about z

@@ -25,7 +25,7 @@ mpc:
     state_timeout: 0.25            # s: joint state not received for this long (wall), or
                                    # object states this far from the joint state (sim): stale
     weights_file: ""               # per-stage cost weights; empty = config/weights.yaml
-    catalogue_file: ""             # container walls (not in /scene); empty = packitin_sim's
+    catalogue_file: ""             # container walls (not in /scene); empty = packitin_core's
     joint_names: [panda_joint1, panda_joint2, panda_joint3, panda_joint4, panda_joint5,
                   panda_joint6, panda_joint7]
     thresholds:

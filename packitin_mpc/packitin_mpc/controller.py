@@ -16,20 +16,19 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from packitin_core import panda
+from packitin_core.paths import InsertionPath
+from packitin_core.scene import Scene
+from packitin_core.world import PUMP_DETACHED, World, nominal_options
 from packitin_mpc.costs import Weights, load_weights
 from packitin_mpc.ilqr import ILQR, IterationStats
 from packitin_mpc.task import (
     DONE,
     FINE_TUNE,
     INSERT,
-    InsertionPath,
     PackingTask,
     StageThresholds,
 )
-from packitin_sim import panda
-from packitin_sim.emulator import PUMP_DETACHED
-from packitin_sim.scene import Scene
-from packitin_sim.world import World, nominal_options
 
 HELD_MODES = ("suction", "rigid")
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from packitin_sim import panda
+from packitin_core import panda
 
 STAGES = ("PRE_PACK", "INSERT", "FINE_TUNE")
 RESIDUALS = ("pos_x", "pos_y", "pos_z", "upright", "yaw", "ee_force", "rjl", "rjv",

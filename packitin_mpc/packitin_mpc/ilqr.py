@@ -32,6 +32,8 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
+from packitin_core import panda
+from packitin_core.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 from packitin_mpc.costs import (
     ApproachHeight,
     TaskCost,
@@ -40,8 +42,6 @@ from packitin_mpc.costs import (
     WallClearance,
     Weights,
 )
-from packitin_sim import panda
-from packitin_sim.world import HELD_POS_SENSOR, HELD_ZAXIS_SENSOR, World
 
 try:  # numpy's inverse without its Python wrapper: 3 us instead of 9 for Q_uu (7 x 7), per step
     from numpy.linalg._umath_linalg import inv as _inverse_gufunc

@@ -70,32 +70,11 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from packitin_mpc import costs
-from packitin_mpc.controller import (
-    HELD_MODES,
-    MeasuredState,
-    MPCOptions,
-    PackingMPC,
-    Plan,
-    is_blocked,
-    plan_points,
-)
-from packitin_mpc.costs import load_weights
-from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, InsertionPath, StageThresholds
-from packitin_msgs.action import PackObject
-from packitin_msgs.msg import (
-    MpcDiagnostics,
-    ObjectState,
-    ObjectStateArray,
-    PumpState,
-    RobotStatus,
-    SceneDescription,
-    TaskStatus,
-)
-from packitin_msgs.srv import PlanPlacement
-from packitin_sim import panda
-from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import (
+from packitin_core import panda
+from packitin_core.catalogue import load_catalogue
+from packitin_core.messages import insertion_path_from_msg, scene_from_description
+from packitin_core.poses import PoseError, check_pose
+from packitin_core.ros_util import (
     LATCHED,
     SENSOR,
     LatchedSubscription,
@@ -107,7 +86,29 @@ from packitin_sim.ros_util import (
     run_node,
     set_stamp,
 )
-from packitin_sim.scene_msg import scene_from_description
+from packitin_mpc import costs
+from packitin_mpc.controller import (
+    HELD_MODES,
+    MeasuredState,
+    MPCOptions,
+    PackingMPC,
+    Plan,
+    is_blocked,
+    plan_points,
+)
+from packitin_mpc.costs import load_weights
+from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, StageThresholds
+from packitin_msgs.action import PackObject
+from packitin_msgs.msg import (
+    MpcDiagnostics,
+    ObjectState,
+    ObjectStateArray,
+    PumpState,
+    RobotStatus,
+    SceneDescription,
+    TaskStatus,
+)
+from packitin_msgs.srv import PlanPlacement
 
 WORLD_FRAMES = ("", "world")
 STAGES = {PRE_PACK: TaskStatus.STAGE_PRE_PACK, INSERT: TaskStatus.STAGE_INSERT,
@@ -118,7 +119,6 @@ OUTCOME_NAMES = {TaskStatus.OUTCOME_RUNNING: "running", TaskStatus.OUTCOME_SUCCE
                  TaskStatus.OUTCOME_OBJECT_DETACHED: "object detached",
                  TaskStatus.OUTCOME_ABORTED: "aborted"}
 IDLE_POLL = 0.05             # s of wall time between input polls while no goal runs
-QUATERNION_TOLERANCE = 0.05  # | |q| - 1 | beyond which an object orientation is not a rotation
 REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is averaged
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
 BAD_STATE_RETRY = 0.02       # s of wall time before retrying after a skipped cycle
@@ -233,20 +233,6 @@ def pack_target(pose: Pose) -> tuple[np.ndarray, np.ndarray | None]:
     return position, orientation if np.linalg.norm(orientation) > 1e-6 else None
 
 
-def insertion_path(msg) -> InsertionPath | None:
-    """A goal's insertion path (packitin_msgs/InsertionPath), None when it has no points.
-    Raises ValueError for lengths that disagree or times that do not increase."""
-    n = len(msg.times)
-    if n == 0 and not msg.positions and not msg.z_axes:
-        return None
-    if len(msg.positions) != n or len(msg.z_axes) != n:
-        raise ValueError(f"the insertion path has {n} times, {len(msg.positions)} positions "
-                         f"and {len(msg.z_axes)} z axes: they must be as many")
-    return InsertionPath(np.asarray(msg.times, float),
-                         np.array([[q.x, q.y, q.z] for q in msg.positions], float).reshape(n, 3),
-                         np.array([[v.x, v.y, v.z] for v in msg.z_axes], float).reshape(n, 3))
-
-
 def default_weights_file() -> str:
     """The packaged weights: next to the sources (editable installs) or in share/."""
     if Path(costs.DEFAULT_WEIGHTS).is_file():
@@ -295,7 +281,7 @@ class MpcNode(Node):
             weights_file=p("weights_file", "", "per-stage cost weights YAML; empty = packaged "
                            "config/weights.yaml"),
             catalogue_file=p("catalogue_file", "", "catalogue of the container's walls (not in "
-                             "SceneDescription); empty = packitin_sim's"),
+                             "SceneDescription); empty = packitin_core's"),
             joint_names=p("joint_names", list(panda.JOINT_NAMES), "the 7 arm joints in order, "
                           "as in /joint_states and /joint_trajectory"),
             clearance=p("thresholds.clearance", th.clearance, "m, dz of the pre-pack pose above "
@@ -575,7 +561,7 @@ class MpcNode(Node):
             return self._reject(f"no object states yet on {self.object_state_topic}")
         try:
             position, orientation = pack_target(goal.pack_pose.pose)
-            path = insertion_path(goal.insertion_path)
+            path = insertion_path_from_msg(goal.insertion_path)
         except ValueError as error:
             return self._reject(str(error))
         with self._mpc_lock:
@@ -733,13 +719,12 @@ class MpcNode(Node):
             return (f"the object states are stale ({skew:.3f} s from the joint state, "
                     f"state_timeout {timeout:g} s)")
         for name in model_objects:
-            pos, quat = objects.poses[name]
-            norm = float(np.linalg.norm(quat))
-            if not (np.all(np.isfinite(pos)) and math.isfinite(norm)
-                    and np.all(np.isfinite(objects.velocities[name]))):
-                return f"the state of {name} contains NaN or inf"
-            if abs(norm - 1.0) > QUATERNION_TOLERANCE:
-                return f"the orientation of {name} is not a unit quaternion (|q| = {norm:.3f})"
+            try:
+                check_pose(name, *objects.poses[name])
+            except PoseError as error:
+                return f"the state of {str(error)}"
+            if not np.all(np.isfinite(objects.velocities[name])):
+                return f"the state of {name}: velocity contains NaN or inf"
         return None
 
     def _cycle(self, episode: Episode) -> bool:

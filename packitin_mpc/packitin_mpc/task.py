@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from packitin_core.paths import InsertionPath
 from packitin_mpc.costs import TaskTarget
 
 PRE_PACK, INSERT, FINE_TUNE, DONE = "PRE_PACK", "INSERT", "FINE_TUNE", "DONE"
@@ -63,42 +64,6 @@ class StageThresholds:
     # m: the path time of an INSERT that follows a path waits while the held object is
     # further than this from the path's pose.
     path_lag: float = 0.02
-
-
-@dataclass(frozen=True)
-class InsertionPath:
-    """The held object's pose along an insertion, from the pre-pack pose down: times (n,) s
-    from the INSERT's start, its centre (n, 3) and z axis (n, 3), world frame."""
-
-    times: np.ndarray
-    positions: np.ndarray
-    zaxes: np.ndarray
-
-    def __post_init__(self) -> None:
-        times, positions, zaxes = (np.asarray(a, float) for a in
-                                   (self.times, self.positions, self.zaxes))
-        n = times.shape[0] if times.ndim == 1 else 0
-        if n < 2 or positions.shape != (n, 3) or zaxes.shape != (n, 3) or not (
-                np.all(np.isfinite(times)) and np.all(np.isfinite(positions))
-                and np.all(np.isfinite(zaxes)) and np.all(np.diff(times) > 0.0)):
-            raise ValueError("an insertion path needs n >= 2 increasing finite times, (n, 3) "
-                             "finite positions and z axes")
-        object.__setattr__(self, "times", times)
-        object.__setattr__(self, "positions", positions)
-        object.__setattr__(self, "zaxes", zaxes)
-
-    @property
-    def duration(self) -> float:
-        return float(self.times[-1])
-
-    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centres (len(t), 3) and z axes' x, y (len(t), 2) at times t, held at the ends."""
-        t = np.asarray(t, float)
-        positions = np.column_stack([np.interp(t, self.times, self.positions[:, k])
-                                     for k in range(3)])
-        zaxis_xy = np.column_stack([np.interp(t, self.times, self.zaxes[:, k])
-                                    for k in range(2)])
-        return positions, zaxis_xy
 
 
 class PackingTask:

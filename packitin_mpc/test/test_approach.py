@@ -2,11 +2,11 @@
 
 import numpy as np
 
+from packitin_core.scene import upright_scene
+from packitin_core.world import World, WorldOptions
 from packitin_mpc.costs import DEFAULT_WEIGHTS, ApproachHeight, TaskTarget, load_weights
 from packitin_mpc.ilqr import APPROACH_MARGIN, approach_height
 from packitin_mpc.task import INSERT, PRE_PACK, PackingTask
-from packitin_sim.scene import upright_scene
-from packitin_sim.world import World, WorldOptions
 
 TARGET = np.array([0.55, 0.05, 0.1825])
 

@@ -5,9 +5,11 @@ plans with them, except the INSERTs that follow an insertion path (path_blind)."
 import numpy as np
 import pytest
 
+from packitin_core.catalogue import load_catalogue
+from packitin_core.paths import InsertionPath
+from packitin_core.scene import upright_scene
 from packitin_mpc.controller import MeasuredState, MPCOptions, PackingMPC
-from packitin_mpc.task import INSERT, PRE_PACK, InsertionPath
-from packitin_sim.scene import load_catalogue, upright_scene
+from packitin_mpc.task import INSERT, PRE_PACK
 
 PACK = np.array([0.55, 0.0, 0.0625])
 SCENE = upright_scene([(load_catalogue().get("tomato_can"), (0.55, 0.0))])

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from packitin_core.world import World, WorldOptions
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
 from packitin_sim.emulator import Emulator
-from packitin_sim.scene import generate_scene
-from packitin_sim.world import World, WorldOptions
+from packitin_sim.scene_generator import generate_scene
 
 # The placement planner's answer for scene 6 (S = 300, M = 30, seed 0), fixed here so that the
 # test follows the MPC alone: the padded carton touches the tomato tin and the tea box there,

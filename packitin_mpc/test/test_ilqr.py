@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
+from packitin_core.catalogue import load_catalogue
+from packitin_core.scene import upright_scene
+from packitin_core.world import World, WorldOptions, nominal_options
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
 from packitin_mpc.costs import TaskTarget, load_weights
 from packitin_mpc.ilqr import ILQR
-from packitin_sim.catalogue import load_catalogue
 from packitin_sim.emulator import Emulator
-from packitin_sim.scene import upright_scene
-from packitin_sim.world import World, WorldOptions, nominal_options
 
 PRE_PACK_TARGET = np.array([0.5, -0.05, 0.1825])
 
@@ -274,7 +274,7 @@ def test_knots_differenced_on_the_robot_and_touched_objects_match_the_whole_scen
     """Each knot's derivatives come from a model of the robot and only the objects it touches:
     they must equal the whole scene's, in free motion (five objects, none touched) and with
     the carton pressing on a can while another can stands apart."""
-    from packitin_sim.scene import generate_scene
+    from packitin_sim.scene_generator import generate_scene
 
     scene = generate_scene(0)
     world = World(scene, nominal_options(task_sensors=True, object_joints="slide"))

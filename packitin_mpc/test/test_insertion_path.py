@@ -4,8 +4,9 @@ closely the held object keeps up, and the path residual that pulls it along."""
 import numpy as np
 import pytest
 
+from packitin_core.paths import InsertionPath
 from packitin_mpc.costs import TaskCost, TaskTarget, TrajectoryQuantities, load_weights
-from packitin_mpc.task import INSERT, PRE_PACK, InsertionPath, PackingTask, StageThresholds
+from packitin_mpc.task import INSERT, PRE_PACK, PackingTask, StageThresholds
 
 PACK = np.array([0.5, 0.0, 0.05])
 DT = 0.006

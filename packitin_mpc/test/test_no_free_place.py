@@ -5,13 +5,13 @@ none --plan-seed scene --plan-from settled --held-mode rigid)."""
 
 import pytest
 
+from packitin_core.footprint import has_collision_free_placement
+from packitin_core.world import World, WorldOptions
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
-from packitin_mpc.task import InsertionPath
 from packitin_planner.insertion import InsertionSearch, InsertionSettings
 from packitin_planner.placement import PlacementPlanner
 from packitin_sim.emulator import Emulator
-from packitin_sim.scene import GeneratorSettings, generate_scene, has_collision_free_placement
-from packitin_sim.world import World, WorldOptions
+from packitin_sim.scene_generator import GeneratorSettings, generate_scene
 
 SEED = 1000
 SETTLE_STEPS = 500  # the benchmark's settling burst: 0.5 s with the arm holding
@@ -31,7 +31,7 @@ def test_a_scene_without_a_free_place_is_packed_by_following_the_insertion_path(
     # A smaller search than the default (96 x 6), still one that finds this way in.
     with InsertionSearch(scene, InsertionSettings(samples=48, iterations=4, seed=SEED)) as search:
         motion = search.search(poses, placement.pack_pos, placement.pack_quat)
-    path = InsertionPath(motion.times, motion.object_positions, motion.object_zaxes)
+    path = motion.path()
     mpc = PackingMPC(scene, MPCOptions(held_mode="rigid"))
     mpc.set_goal(placement.pack_pos, list(placement.collision_objects), placement.pack_quat,
                  path=path)

@@ -5,6 +5,7 @@ and only when the tool holds the object rigidly."""
 import numpy as np
 import pytest
 
+from packitin_core.scene import upright_scene
 from packitin_mpc.controller import MPCOptions, PackingMPC
 from packitin_mpc.costs import (
     DEFAULT_WEIGHTS,
@@ -14,7 +15,6 @@ from packitin_mpc.costs import (
     load_weights,
 )
 from packitin_mpc.task import INSERT, PackingTask, StageThresholds
-from packitin_sim.scene import upright_scene
 
 
 def pressing(force: float, n: int = 4) -> TrajectoryQuantities:

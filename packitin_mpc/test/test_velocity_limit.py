@@ -5,6 +5,9 @@ throwing the arm about."""
 import numpy as np
 import pytest
 
+from packitin_core import panda
+from packitin_core.scene import upright_scene
+from packitin_core.world import World, WorldOptions
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
 from packitin_mpc.costs import (
     DEFAULT_WEIGHTS,
@@ -15,10 +18,7 @@ from packitin_mpc.costs import (
     TrajectoryQuantities,
     load_weights,
 )
-from packitin_sim import panda
 from packitin_sim.emulator import Emulator
-from packitin_sim.scene import upright_scene
-from packitin_sim.world import World, WorldOptions
 
 
 def at_rest_except(qd: np.ndarray) -> TrajectoryQuantities:

@@ -3,13 +3,13 @@
 import mujoco
 import numpy as np
 
+from packitin_core import panda
+from packitin_core.scene import upright_scene
+from packitin_core.world import World, WorldOptions
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
 from packitin_mpc.costs import DEFAULT_WEIGHTS, WallClearance, load_weights
 from packitin_mpc.ilqr import wall_clearance
-from packitin_sim import panda
 from packitin_sim.emulator import Emulator
-from packitin_sim.scene import upright_scene
-from packitin_sim.world import World, WorldOptions
 
 UP = np.array([0.0, 0.0, 1.0])
 

@@ -4,6 +4,8 @@ headings, PRE-PACK waiting for it, and a closed loop that turns the carton to it
 import mujoco
 import numpy as np
 
+from packitin_core.scene import upright_scene
+from packitin_core.world import World, WorldOptions
 from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
 from packitin_mpc.costs import (
     DEFAULT_WEIGHTS,
@@ -14,8 +16,6 @@ from packitin_mpc.costs import (
 )
 from packitin_mpc.task import INSERT, PRE_PACK, PackingTask
 from packitin_sim.emulator import Emulator
-from packitin_sim.scene import upright_scene
-from packitin_sim.world import World, WorldOptions
 
 
 def quantities(xaxis: np.ndarray) -> TrajectoryQuantities:

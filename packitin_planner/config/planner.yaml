@@ -39,5 +39,5 @@ planner:
     timestep: 0.006               # s, the planner's physics step (the MPC's)
     state_source: estimator       # estimator (/estimator/objects) | ground_truth (/ground_truth/objects)
     scene_file: ""                # a saved scene for the geometry; empty = the latched /scene topic
-    catalogue_file: ""            # container walls and packable objects; empty = packitin_sim's
+    catalogue_file: ""            # container walls and packable objects; empty = packitin_core's
     markers: true                 # publish /plan_placement/markers (latched MarkerArray)

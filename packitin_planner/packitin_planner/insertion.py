@@ -14,7 +14,7 @@ Why a drive and not the arm: a rollout of the carton alone costs a tenth of one 
 and the force cap is what makes a rollout mean something (a stiff drive reaches the floor
 every time by forcing through objects at hundreds of newtons). What it finds is a path of the
 object's pose that the MPC's INSERT can then follow with the arm (`InsertionMotion.object_zaxes`
-and `object_positions` over `times`: packitin_mpc.task.InsertionPath).
+and `object_positions` over `times`: `InsertionMotion.path()`).
 """
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from packitin_sim import panda
-from packitin_sim.scene import Scene, build_scene_spec
+from packitin_core import panda
+from packitin_core.paths import InsertionPath
+from packitin_core.scene import Scene, build_scene_spec
 
 Pose = tuple[Sequence[float], Sequence[float]]  # (pos xyz, quat wxyz), world frame
 
@@ -128,6 +129,12 @@ class InsertionMotion:
     history: list[dict] = field(default_factory=list)  # per iteration: best and elite costs
     # The straight descent (the first candidate): how far down it got, whether it reached.
     straight_descent: dict = field(default_factory=dict)
+
+    def path(self, every: int = 1) -> InsertionPath:
+        """The held object's path, one point in `every` steps (and the last)."""
+        index = np.unique(np.append(np.arange(0, len(self.times), every), len(self.times) - 1))
+        return InsertionPath(self.times[index], self.object_positions[index],
+                             self.object_zaxes[index])
 
     def target_at(self, t: float) -> np.ndarray:
         """The tip's target (x, y, z, yaw, tilt_x, tilt_y) at time t (held at the ends)."""

@@ -69,11 +69,12 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from packitin_sim import panda
-from packitin_sim.catalogue import ObjectSpec, add_object
-from packitin_sim.scene import PlacedObject, Scene, build_scene_spec, object_aabb
+from packitin_core import panda
+from packitin_core.catalogue import ObjectSpec, add_object
+from packitin_core.footprint import object_aabb
+from packitin_core.scene import PlacedObject, Scene, build_scene_spec
 
-from .footprint import snug_spots
+from .snug_spots import snug_spots
 
 STRATEGY_PHYSICS_INFORMED = "physics_informed"
 STRATEGY_RANDOM = "random"  # the paper's Uninformed Pose baseline
@@ -153,7 +154,7 @@ class PlannerSettings:
     descent_tolerance: float = 0.003  # m
     # Beyond the paper: when every descended sample stays up (rises beyond descent_tolerance),
     # this many floor poses whose footprint overlaps the objects' floor shadows least
-    # (footprint.snug_spots: the gaps a few lattice points wide that uniform samples miss) are
+    # (snug_spots.snug_spots: the gaps a few lattice points wide that uniform samples miss) are
     # scored and brought down as well, and the answer is the cheapest of all the descended.
     # Only then: as candidates from the start they won gaps against walls that the arm then
     # approached onto a wall's rim. 0 = off, the default: the `ideal` table was measured with

@@ -21,14 +21,31 @@ import traceback
 import mujoco.rollout
 import numpy as np
 import rclpy
-from geometry_msgs.msg import Point, Vector3
+from geometry_msgs.msg import Point
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from packitin_msgs.msg import InsertionPath, ObjectStateArray, SceneDescription
+from packitin_core.catalogue import ObjectSpec, load_catalogue
+from packitin_core.messages import (
+    insertion_path_to_msg,
+    poses_from_states,
+    scene_from_description,
+)
+from packitin_core.ros_util import (
+    LATCHED,
+    LatchedSubscription,
+    PolledStream,
+    declare,
+    from_time,
+    run_node,
+    set_pose,
+    to_pose,
+)
+from packitin_core.scene import Scene
+from packitin_msgs.msg import ObjectStateArray, SceneDescription
 from packitin_msgs.srv import PlanPlacement
 from packitin_planner.insertion import InsertionMotion, InsertionSearch, InsertionSettings
 from packitin_planner.placement import (
@@ -39,24 +56,12 @@ from packitin_planner.placement import (
     PlannerSettings,
     PlanningInputError,
 )
-from packitin_sim.catalogue import ObjectSpec, load_catalogue
-from packitin_sim.ros_util import (
-    LATCHED,
-    LatchedSubscription,
-    PolledStream,
-    declare,
-    from_time,
-    run_node,
-    set_pose,
-    to_pose,
-)
-from packitin_sim.scene import Scene
-from packitin_sim.scene_msg import poses_from_states, scene_from_description
 
 STATE_TOPICS = {"estimator": "/estimator/objects", "ground_truth": "/ground_truth/objects"}
 STRATEGY_NAMES = {PlanPlacement.Request.STRATEGY_PHYSICS_INFORMED: STRATEGY_PHYSICS_INFORMED,
                   PlanPlacement.Request.STRATEGY_RANDOM: STRATEGY_RANDOM}
 DEFAULT_FRAME = "world"
+PATH_POINT_EVERY = 10  # search steps per path point: 40 ms apart, finer than the MPC needs
 # Parameters that change the planner's costs or sample counts: settable while running.
 _COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
                     "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw",
@@ -134,7 +139,7 @@ class PlannerNode(Node):
             scene_file=p("scene_file", "", "scene file (Scene.save) giving the geometry; empty "
                          "= the latched /scene topic", read_only=True),
             catalogue_file=p("catalogue_file", "", "object catalogue YAML: container walls and "
-                             "the objects that can be packed; empty = packitin_sim's",
+                             "the objects that can be packed; empty = packitin_core's",
                              read_only=True),
             markers=p("markers", True, "publish /plan_placement/markers"),
             insertion_samples=p("insertion.samples", InsertionSettings.samples, "insertion "
@@ -290,7 +295,9 @@ class PlannerNode(Node):
                 result.notes.append(f"no insertion path: {type(error).__name__}: {error}")
                 self.get_logger().error(f"insertion search failed\n{traceback.format_exc()}")
             else:
-                response.insertion_path = insertion_path_msg(motion)
+                response.insertion_path = insertion_path_to_msg(
+                    motion.path(every=PATH_POINT_EVERY), motion.reached_base, motion.max_push,
+                    motion.search_time)
                 result.notes.append(
                     f"insertion path of {motion.times[-1]:.1f} s "
                     f"({'reaches' if motion.reached_base else 'does not reach'} the base in "
@@ -465,20 +472,6 @@ class PlannerNode(Node):
             self._rollout = None
         self._reader.destroy_node()
         return super().destroy_node()
-
-
-def insertion_path_msg(motion: InsertionMotion, every: int = 10) -> InsertionPath:
-    """The searched motion's path of the held object, one point in `every` steps (and its
-    last): 40 ms apart at the default timestep, finer than the MPC's horizon needs."""
-    index = np.unique(np.append(np.arange(0, len(motion.times), every), len(motion.times) - 1))
-    return InsertionPath(
-        times=[float(t) for t in motion.times[index]],
-        positions=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-                   for p in motion.object_positions[index]],
-        z_axes=[Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
-                for v in motion.object_zaxes[index]],
-        reached_base=bool(motion.reached_base), max_push=float(motion.max_push),
-        search_time=float(motion.search_time))
 
 
 def _shape(marker: Marker, spec: ObjectSpec, grow: float = 0.0) -> None:

@@ -8,18 +8,14 @@ import mujoco
 import numpy as np
 import pytest
 
+from packitin_core.catalogue import load_catalogue
+from packitin_core.footprint import containment_violations, has_collision_free_placement
+from packitin_core.scene import PlacedObject, Scene
 from packitin_planner.placement import (
     STRATEGY_RANDOM,
     PlacementPlanner,
     PlannerSettings,
     PlanningInputError,
-)
-from packitin_sim.catalogue import load_catalogue
-from packitin_sim.scene import (
-    PlacedObject,
-    Scene,
-    containment_violations,
-    has_collision_free_placement,
 )
 
 CATALOGUE = load_catalogue()

@@ -4,7 +4,7 @@ hardware:
   ros__parameters:
     scene_seed: 0              # generated scene (used when scene_file is empty)
     scene_file: ""             # a saved scene (Scene.save) to load instead
-    catalogue_file: ""         # object catalogue; empty = packitin_sim/config/catalogue.yaml
+    catalogue_file: ""         # object catalogue; empty = packitin_core/config/catalogue.yaml
     timestep: 0.001            # s: physics and the 1 kHz joint controller
     held_mode: suction         # suction (soft hold that can let go) | rigid (the paper's model)
     suction:

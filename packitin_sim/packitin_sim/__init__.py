@@ -1,5 +1,5 @@
-"""MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system; scene
-and world-model building reused by the other packages."""
+"""The MuJoCo emulator of the Franka Panda, its vacuum pump and the OptiTrack mocap system, and
+the scene generator."""
 
 import os
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from packitin_sim import panda
-from packitin_sim.controller import (
+from packitin_core import panda
+from packitin_core.tracking import (
     PAPER_KD,
     PAPER_KP,
     JointTrajectory,
@@ -24,10 +24,15 @@ from packitin_sim.controller import (
     make_trajectory,
     pd_ff_torque,
 )
-from packitin_sim.world import World, cross, held_load_torque
-
-# Pump states, as in packitin_msgs/msg/PumpState.
-PUMP_OFF, PUMP_HOLDING, PUMP_VACUUM_NO_OBJECT, PUMP_DETACHED = 0, 1, 2, 3
+from packitin_core.world import (
+    PUMP_DETACHED,
+    PUMP_HOLDING,
+    PUMP_OFF,
+    PUMP_VACUUM_NO_OBJECT,
+    World,
+    cross,
+    held_load_torque,
+)
 
 # As a plain int: comparing an array with the pybind enum is ~50 us.
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)

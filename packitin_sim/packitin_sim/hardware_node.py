@@ -28,6 +28,23 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from packitin_core import panda
+from packitin_core.catalogue import load_catalogue
+from packitin_core.messages import scene_description
+from packitin_core.ros_util import (
+    LATCHED,
+    declare,
+    from_time,
+    release_freed_memory,
+    run_node,
+    set_pose,
+    set_stamp,
+    set_xyz,
+    to_time,
+)
+from packitin_core.scene import Scene
+from packitin_core.tracking import TrajectoryError
+from packitin_core.world import Mismatch, SuctionLimits, World, WorldOptions
 from packitin_msgs.msg import (
     MocapBody,
     MocapFrame,
@@ -37,26 +54,10 @@ from packitin_msgs.msg import (
     RobotStatus,
 )
 from packitin_msgs.srv import RenderImage, ResetScene, SetPump, SetSpeedFactor, StepSimulation
-from packitin_sim import panda
-from packitin_sim.catalogue import load_catalogue
-from packitin_sim.controller import TrajectoryError
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate
 from packitin_sim.mocap import MocapSystem, default_camera_positions
 from packitin_sim.render import render_png
-from packitin_sim.ros_util import (
-    LATCHED,
-    declare,
-    from_time,
-    release_freed_memory,
-    run_node,
-    scene_description,
-    set_pose,
-    set_stamp,
-    set_xyz,
-    to_time,
-)
-from packitin_sim.scene import Scene, generate_scene
-from packitin_sim.world import Mismatch, SuctionLimits, World, WorldOptions
+from packitin_sim.scene_generator import generate_scene
 
 WORLD_FRAME = "world"
 

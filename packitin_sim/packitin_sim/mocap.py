@@ -123,33 +123,6 @@ class MocapSystem:
         return readings
 
 
-class PoseError(ValueError):
-    """A measured pose that must not be used; `reason` is a short key for rate-limiting."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
-
-
-def check_pose(name: str, pos, quat, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """(pos, unit quat w, x, y, z) of a measured pose; PoseError when it is missing, the wrong
-    size, NaN/inf, or its quaternion norm is off by more than tolerance. The estimator and the
-    franka bridge's mocap input share it."""
-    if pos is None or quat is None:
-        raise PoseError("bad_pose", f"{name}: a valid measurement needs a pose")
-    pos = np.asarray(pos, dtype=float).reshape(-1)
-    quat = np.asarray(quat, dtype=float).reshape(-1)
-    if pos.shape != (3,) or quat.shape != (4,):
-        raise PoseError("bad_pose", f"{name}: pose needs 3 + 4 numbers")
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
-        raise PoseError("pose_nan", f"{name}: pose contains NaN or inf")
-    norm = float(np.linalg.norm(quat))
-    if abs(norm - 1.0) > tolerance:
-        raise PoseError("quaternion_norm", f"{name}: quaternion norm {norm:.4f} is not 1 "
-                        f"(tolerance {tolerance})")
-    return pos.copy(), quat / norm
-
-
 def _top_height(model: mujoco.MjModel, body: int) -> float:
     """Height of the body's top (the highest corner of its geoms' boxes) over its origin, in
     its own frame; a hair below, so that a ray to it ends inside the body's own geom."""

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 from PIL import Image
 
-from packitin_sim import panda
+from packitin_core import panda
 
 
 def render(model: mujoco.MjModel, data: mujoco.MjData, camera: str = "overhead",

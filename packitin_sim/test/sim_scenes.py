@@ -1,7 +1,7 @@
 """Hand-built scenes for the simulator's tests."""
 
-from packitin_sim.catalogue import ObjectSpec, load_catalogue
-from packitin_sim.scene import Scene, upright_scene
+from packitin_core.catalogue import ObjectSpec, load_catalogue
+from packitin_core.scene import Scene, upright_scene
 
 
 def hand_built_scene(objects: list[tuple[ObjectSpec, tuple[float, float]]],

@@ -7,8 +7,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from packitin_sim import panda
-from packitin_sim.catalogue import ObjectSpec
+from packitin_core import panda
+from packitin_core.catalogue import ObjectSpec
+from packitin_core.world import SuctionLimits, World, WorldOptions
 from packitin_sim.emulator import (
     PUMP_DETACHED,
     PUMP_HOLDING,
@@ -16,7 +17,6 @@ from packitin_sim.emulator import (
     ControllerConfig,
     Emulator,
 )
-from packitin_sim.world import SuctionLimits, World, WorldOptions
 
 from sim_scenes import catalogue_object, hand_built_scene
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 
+from packitin_core.world import World, WorldOptions
 from packitin_sim.mocap import MocapSystem, default_camera_positions
-from packitin_sim.world import World, WorldOptions
 
 from sim_scenes import catalogue_object, hand_built_scene
 

@@ -11,18 +11,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from packitin_sim.catalogue import ObjectSpec, load_catalogue
-from packitin_sim.scene import (
-    GeneratorSettings,
-    PlacedObject,
-    Scene,
-    build_scene_spec,
-    find_collision_free_placement,
-    free_place_flags,
-    generate_scene,
-    has_collision_free_placement,
-    object_poses,
-)
+from packitin_core.catalogue import ObjectSpec, load_catalogue
+from packitin_core.footprint import find_collision_free_placement, has_collision_free_placement
+from packitin_core.scene import PlacedObject, Scene, build_scene_spec, object_poses
+from packitin_sim.scene_generator import GeneratorSettings, free_place_flags, generate_scene
 
 SEEDS = (0, 1, 2)
 WALLS = [f"container_wall_{side}" for side in ("xneg", "xpos", "yneg", "ypos")]

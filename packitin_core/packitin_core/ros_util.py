@@ -103,31 +103,6 @@ def from_pose(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     return np.array([p.x, p.y, p.z]), np.array([o.w, o.x, o.y, o.z])
 
 
-def object_description(spec, pos=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0)):
-    """An ObjectDescription message from a catalogue ObjectSpec."""
-    from packitin_msgs.msg import ObjectDescription
-
-    shape = ObjectDescription.SHAPE_BOX if spec.shape == "box" else ObjectDescription.SHAPE_CYLINDER
-    return ObjectDescription(name=spec.name, shape=shape, size=[float(s) for s in spec.size_xyz],
-                             mass=float(spec.mass), friction=float(spec.friction),
-                             pose=to_pose(pos, quat))
-
-
-def scene_description(scene, source_file: str = ""):
-    """A SceneDescription message of a Scene (the nominal one: what the models know)."""
-    from packitin_msgs.msg import SceneDescription
-
-    container = scene.container
-    msg = SceneDescription(scene_id=scene.scene_id, seed=-1 if scene.seed is None else scene.seed,
-                           source_file=source_file, h_max=float(container.h_max))
-    msg.container_pose = to_pose(container.pos, container.quat)
-    msg.container_size = [float(s) for s in container.size]
-    msg.object_to_pack = object_description(scene.object_to_pack_spec)
-    msg.objects = [object_description(scene.spec(p.name), p.pos, p.quat)
-                   for p in scene.placed_objects]
-    return msg
-
-
 def call_service(client, request, timeout: float = 30.0, spin=None):
     """Wait for the service, call it and wait for the answer; TimeoutError after timeout s.
 

@@ -17,12 +17,13 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from packitin_sim import panda
-from packitin_sim.catalogue import Catalogue, load_catalogue
+from packitin_core import panda
+from packitin_core.catalogue import Catalogue, load_catalogue
+from packitin_core.footprint import object_aabb
+from packitin_core.scene import PlacedObject, Scene
+from packitin_core.world import Mismatch, World, WorldOptions
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate
 from packitin_sim.mocap import MocapBodyReading, MocapSystem, default_camera_positions
-from packitin_sim.scene import PlacedObject, Scene, object_aabb
-from packitin_sim.world import Mismatch, World, WorldOptions
 
 
 def tip_ik(world: World, target: np.ndarray, q_init: np.ndarray, iterations: int = 200,

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from packitin_sim import panda
-from packitin_sim.controller import (
+from packitin_core import panda
+from packitin_core.tracking import (
     TrajectoryError,
     hold_trajectory,
     make_trajectory,

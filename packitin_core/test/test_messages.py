@@ -1,14 +1,14 @@
-"""Scenes and states from messages: the inverse of packitin_sim.ros_util's conversions."""
+"""Scenes and states from messages: the inverse of packitin_core.ros_util's conversions."""
 
 import math
 
 import pytest
 
+from packitin_core.catalogue import load_catalogue
+from packitin_core.messages import poses_from_states, scene_description, scene_from_description
+from packitin_core.ros_util import set_pose
 from packitin_msgs.msg import ObjectDescription, ObjectState, ObjectStateArray
-from packitin_sim.catalogue import load_catalogue
-from packitin_sim.ros_util import scene_description, set_pose
-from packitin_sim.scene import generate_scene
-from packitin_sim.scene_msg import poses_from_states, scene_from_description
+from packitin_sim.scene_generator import generate_scene
 
 
 def test_a_scene_survives_the_round_trip_through_its_message():

@@ -296,7 +296,7 @@ def default_catalogue_path() -> Path:
     except ImportError:
         return DEFAULT_CATALOGUE_PATH
     try:
-        share = Path(get_package_share_directory("packitin_sim"))
+        share = Path(get_package_share_directory("packitin_core"))
     except LookupError:  # PackageNotFoundError
         return DEFAULT_CATALOGUE_PATH
     return share / "config" / "catalogue.yaml"

@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from packitin_sim.scene import generate_scene
-from packitin_sim.world import World, WorldOptions, nominal_options
+from packitin_core.world import World, WorldOptions, nominal_options
+from packitin_sim.scene_generator import generate_scene
 
 
 @pytest.fixture(scope="module")

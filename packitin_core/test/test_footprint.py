@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from packitin_planner.footprint import footprint_overlaps
+from packitin_core.footprint import footprint_overlaps
 
 SQUARE = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.1], [0.0, 0.1]])  # a 10 cm shadow
 

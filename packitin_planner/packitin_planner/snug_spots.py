@@ -14,44 +14,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from packitin_sim.scene import Scene, object_vertices, slab_shadow
-
-
-def _shadow_axes(shadow: np.ndarray) -> np.ndarray:
-    """Unit edge normals of a convex polygon (k, 2): its separating axes."""
-    edges = np.roll(shadow, -1, axis=0) - shadow
-    normals = np.column_stack([edges[:, 1], -edges[:, 0]])
-    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
-
-
-def footprint_overlaps(shadows: list[np.ndarray], points: np.ndarray, yaw: float,
-                       half_x: float, half_y: float) -> np.ndarray:
-    """(n_points, n_shadows) how deep a half_x by half_y rectangle at each point (container
-    frame x, y) and yaw overlaps each convex shadow: the smallest overlap over the separating
-    axes (m), the way out; negative where they are apart, by at least that much."""
-    cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
-    axis_x, axis_y = np.array([cos_yaw, sin_yaw]), np.array([-sin_yaw, cos_yaw])
-    reach_x = half_x * abs(cos_yaw) + half_y * abs(sin_yaw)  # the footprint's bounding box
-    reach_y = half_x * abs(sin_yaw) + half_y * abs(cos_yaw)
-    depths = np.empty((len(points), len(shadows)))
-    for j, shadow in enumerate(shadows):
-        # Bounding boxes first: apart by their gap at least; only the rest needs every axis.
-        gap = np.maximum.reduce([shadow[:, 0].min() - (points[:, 0] + reach_x),
-                                 points[:, 0] - reach_x - shadow[:, 0].max(),
-                                 shadow[:, 1].min() - (points[:, 1] + reach_y),
-                                 points[:, 1] - reach_y - shadow[:, 1].max()])
-        depths[:, j] = -gap
-        near = np.flatnonzero(gap < 0.0)
-        if not len(near):
-            continue
-        axes = np.vstack([axis_x, axis_y, _shadow_axes(shadow)])
-        reach = half_x * np.abs(axes @ axis_x) + half_y * np.abs(axes @ axis_y)
-        centre = points[near] @ axes.T  # (n, axes)
-        projected = shadow @ axes.T  # (k, axes)
-        overlap = np.minimum(centre + reach - projected.min(axis=0),
-                             projected.max(axis=0) - (centre - reach))
-        depths[near, j] = overlap.min(axis=1)
-    return depths
+from packitin_core.footprint import footprint_overlaps, object_vertices, slab_shadow
+from packitin_core.scene import Scene
 
 
 def snug_spots(scene: Scene, room: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from packitin_sim import panda
+from packitin_core import panda
 
 HAS_MESHES = panda.visual_mesh_dir() is not None
 

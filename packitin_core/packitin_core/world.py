@@ -18,11 +18,13 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from packitin_sim import panda
-from packitin_sim.catalogue import add_object
-from packitin_sim.scene import Scene, build_scene_spec
+from packitin_core import panda
+from packitin_core.catalogue import add_object
+from packitin_core.scene import Scene, build_scene_spec
 
 HELD_MODES = ("suction", "rigid", "none")
+# Pump states, as in packitin_msgs/msg/PumpState.
+PUMP_OFF, PUMP_HOLDING, PUMP_VACUUM_NO_OBJECT, PUMP_DETACHED = 0, 1, 2, 3
 # Deepest interpenetration of two objects a scene may have (settled scenes: a few mm at most).
 MAX_OBJECT_OVERLAP = 0.01
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from packitin_sim.catalogue import (
+from packitin_core.catalogue import (
     DEFAULT_CATALOGUE_PATH,
     Catalogue,
     ObjectSpec,

@@ -21,7 +21,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent
-sys.path.insert(0, str(REPO / "bringup_scripts"))
+sys.path.insert(0, str(REPO / "bringup_scripts"))  # ros_isolation, graph, trial, recorder, ...
+sys.path.insert(0, str(REPO / "benchmarks"))  # soak, run_benchmark, ...
 
 import ros_isolation  # noqa: E402
 

@@ -3,7 +3,8 @@
 TrialRunner is one rclpy node with its own executor thread. It talks to the graph only through
 its public interfaces (/hardware/reset, /plan_placement, the /pack_object action), and measures
 the paper's metrics while a goal runs from /ground_truth/objects and /estimator/objects. Used by
-demo.py and run_benchmark.py.
+demo.py and by benchmarks/run_benchmark.py and benchmarks/soak.py (benchmarks/mpc_trials.py and
+benchmarks/insertion_oracle.py take its settling steps).
 """
 
 from __future__ import annotations

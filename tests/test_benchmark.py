@@ -1,5 +1,5 @@
-"""run_benchmark.py on two scenes (short trials): every file with its documented keys, and the
-same seed giving the same trials."""
+"""benchmarks/run_benchmark.py on two scenes (short trials): every file with its documented
+keys, and the same seed giving the same trials."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 
 import ros_isolation
 
-SCRIPT = Path(__file__).resolve().parent.parent / "bringup_scripts" / "run_benchmark.py"
+SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "run_benchmark.py"
 METHODS = ["packitin", "uninformed_physics", "uninformed_pose"]
 
 

@@ -1,5 +1,5 @@
-"""soak.py's verdict on the replan rate: scene by scene, so a run that ends on slower scenes
-is not called a drop and a real slowdown on the same scenes is."""
+"""benchmarks/soak.py's verdict on the replan rate: scene by scene, so a run that ends on slower
+scenes is not called a drop and a real slowdown on the same scenes is."""
 
 from __future__ import annotations
 

@@ -30,7 +30,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# ros_isolation, graph and trial are in bringup_scripts/, this folder's sibling
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bringup_scripts"))
 import ros_isolation  # noqa: E402
 
 MEMORY_GROWTH_GOAL = 0.10

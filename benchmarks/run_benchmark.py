@@ -46,7 +46,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# ros_isolation, graph, trial and trial_metrics: in bringup_scripts/, this folder's sibling
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bringup_scripts"))
 import ros_isolation  # noqa: E402
 
 IMAGES = "images"  # DIR/images: overhead renders of each failed trial, before and after
@@ -627,8 +628,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 1
     results.sort(key=lambda r: r["trial"])
-    command = "bringup_scripts/run_benchmark.py " + " ".join(argv if argv is not None
-                                                             else sys.argv[1:])
+    command = "benchmarks/run_benchmark.py " + " ".join(argv if argv is not None
+                                                        else sys.argv[1:])
     config = {"scenes": len(scenes), "seed": args.seed, "seeds": [s for s, _ in scenes],
               "methods": args.methods, "profile": args.profile, "workers": args.workers,
               "free_space": args.free_space, "mode": args.mode, "time_limit": args.time_limit,

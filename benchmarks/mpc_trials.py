@@ -49,7 +49,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# ros_isolation and trial are in bringup_scripts/, this folder's sibling
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bringup_scripts"))
 import ros_isolation  # noqa: E402
 
 ros_isolation.isolate_this_process()

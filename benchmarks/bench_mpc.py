@@ -28,7 +28,8 @@ ros_isolation.isolate_this_process()
 import numpy as np  # noqa: E402
 
 from packitin_core.world import World, WorldOptions  # noqa: E402
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC  # noqa: E402
+from packitin_mpc.closed_loop import ClosedLoop  # noqa: E402
+from packitin_mpc.controller import MPCOptions, PackingMPC  # noqa: E402
 from packitin_planner.placement import PlacementPlanner  # noqa: E402
 from packitin_sim.emulator import Emulator  # noqa: E402
 from packitin_sim.scene_generator import generate_scene  # noqa: E402

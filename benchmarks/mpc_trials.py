@@ -12,7 +12,7 @@ line. Usage:
                 [--set thresholds.clearance=0.08 --set iterations_per_cycle=2] [--trace DIR]
                 [--cycle 0.04] [--replans 1 [--replan-as-retry]]
                 [--plan-delay cycle|none] [--objects truth|estimator]
-                [--free-space reduced|reachable|none|any] [--blocked-cost 0.1]
+                [--free-space reduced|reachable|none|any]
                 [--insertion-path [--insertion-set samples=48]]
 
 --cycle is the sim time per MPC cycle (one iLQR iteration each, a plan reaching the robot a
@@ -60,8 +60,10 @@ from trial import TrialRunner  # noqa: E402  (ROS-free to import)
 
 from packitin_core.world import World, WorldOptions  # noqa: E402
 from packitin_estimator.physics_estimator import PhysicsEstimator  # noqa: E402
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC, is_blocked  # noqa: E402
+from packitin_mpc.closed_loop import ClosedLoop  # noqa: E402
+from packitin_mpc.controller import MPCOptions, PackingMPC  # noqa: E402
 from packitin_mpc.costs import load_weights  # noqa: E402
+from packitin_mpc.goal import GoalSettings, PackingGoal, Placement, PlacementAnswer  # noqa: E402
 from packitin_planner.insertion import InsertionSearch, InsertionSettings  # noqa: E402
 from packitin_planner.placement import PlacementPlanner, PlannerSettings  # noqa: E402
 from packitin_sim.emulator import ControllerConfig, Emulator, Rate  # noqa: E402
@@ -188,7 +190,6 @@ def run_scene(job: dict) -> dict:
             emulator.step(TrialRunner.SETTLE_STEPS)
             poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
         placement = planner.plan(poses, seed=plan_seed)
-        pack, G = placement.pack_pos, list(placement.collision_objects)
         weights = load_weights(job["weights"]) if job["weights"] else None
         mpc = PackingMPC(scene, mpc_options(job["set"], job["threads"], job["held_mode"]), weights)
 
@@ -201,24 +202,37 @@ def run_scene(job: dict) -> dict:
             searched = {"path_reached": motion.reached_base,
                         "path_search_s": round(motion.search_time, 1)}
 
-        def set_goal(placement, retries=0, path=None):
-            mpc.set_goal(placement.pack_pos, list(placement.collision_objects),
-                         None if job["no_yaw"] else placement.pack_quat, retries,
-                         blocked=is_blocked(placement.cost, job["blocked_cost"]), path=path)
+        def placement_of(result, path=None) -> Placement:
+            return Placement(result.pack_pos, None if job["no_yaw"] else result.pack_quat,
+                             tuple(result.collision_objects), float(result.cost),
+                             bool(result.blocked), path)
 
-        set_goal(placement, path=path)
-        trace = []
         replans = []  # (time, pack, G) of each new placement planned after a stall
 
-        def on_cycle(plan, e):
-            nonlocal pack, G
-            if len(replans) < job["replans"] and mpc.task.stalls > 0:
-                # The INSERT stalled: plan again from where the objects are now.
+        class PlannerPlacements:
+            """New placements from the planner, in-process: planned at once from where the
+            objects are now (the MPC node asks /plan_placement)."""
+
+            unavailable = ""
+
+            def ask(self, index: int) -> bool:
                 poses = {o.name: world.object_pose(o.name) for o in scene.placed_objects}
-                again = planner.plan(poses, seed=plan_seed + len(replans) + 1)
-                set_goal(again, mpc.task.retries if job["replan_as_retry"] else 0)
-                pack, G = again.pack_pos, list(again.collision_objects)
-                replans.append((round(e.time, 3), np.round(pack, 4).tolist(), G))
+                again = planner.plan(poses, seed=plan_seed + index)
+                self._answer = PlacementAnswer(placement_of(again))
+                replans.append((round(emulator.time, 3), np.round(again.pack_pos, 4).tolist(),
+                                list(again.collision_objects)))
+                return True
+
+            def answer(self) -> PlacementAnswer:
+                return self._answer
+
+        settings = GoalSettings(time_limit=job["time_limit"],
+                                max_new_placements=job["replans"],
+                                placement_as_retry=job["replan_as_retry"])
+        goal = PackingGoal(mpc, placement_of(placement, path), settings, PlannerPlacements())
+        trace = []
+
+        def on_cycle(plan, e):
             if job["trace"]:
                 trace.append({"t": round(e.time, 3), "stage": plan.stage,
                               "path_time": round(mpc.task.path_time, 3),
@@ -232,13 +246,14 @@ def run_scene(job: dict) -> dict:
                               "costs": {n: round(c, 4) for n, c in mpc.optimizer.cost_breakdown(
                                   mpc.task.target(mpc.options.horizon)).items() if c > 0.0},
                               "objects": {n: np.round(world.object_pose(n)[0], 4).tolist()
-                                          for n in G}})
+                                          for n in goal.placement.collision_objects}})
 
         sensor = MocapThroughEstimator(scene) if job["objects"] == "estimator" else None
         loop = ClosedLoop(emulator, mpc, cycle=job["cycle"], delayed=job["delayed"],
                           sensor=sensor)
-        result = loop.run(time_limit=job["time_limit"], stop_at_fine_tune=True, on_cycle=on_cycle)
+        result = loop.run(on_cycle=on_cycle, goal=goal)
         held = mpc.held_position(mpc.full_state(loop.measure()))
+        pack, G = goal.placement.position, list(goal.placement.collision_objects)
         mpc.close()
     out = {"seed": seed, "outcome": result.outcome, "stage": result.stage,
            "time_to_base": None if result.reached_fine_tune_at is None
@@ -272,10 +287,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="MPC packing trials on generated scenes.")
     parser.add_argument("--seeds", default="", help="scene seeds, e.g. 0-3,7")
     parser.add_argument("--scenes", type=int, default=4, help="seeds 0..N-1 (without --seeds)")
-    parser.add_argument("--blocked-cost", type=float, default=0.1,
-                        help="a plan costing more (J) is a blocked goal: with a rigid hold, "
-                             "its retries' INSERTs plan without the container's objects (the "
-                             "MPC node's blocked_cost; 0 = never)")
     parser.add_argument("--plan-seed", default="0",
                         help="placement planner seed, or 'scene': the scene's seed (as "
                              "run_benchmark.py's trials plan)")
@@ -331,7 +342,6 @@ def main() -> None:
     insertion_settings(args.insertion_set, 1, 0)
     threads = args.threads or max(1, 2 // args.jobs)
     jobs = [dict(seed=s, plan_seed=args.plan_seed, time_limit=args.time_limit,
-                 blocked_cost=args.blocked_cost,
                  held_mode=args.held_mode, force_limit=args.force_limit, threads=threads,
                  weights=args.weights, set=args.set, planner_set=args.planner_set,
                  trace=args.trace, no_yaw=args.no_yaw, cycle=args.cycle,
@@ -379,7 +389,7 @@ def main() -> None:
                "goal_yaw": not args.no_yaw, "replans": args.replans,
                "replan_as_retry": args.replan_as_retry, "plan_delay": args.plan_delay,
                "objects": args.objects, "plan_seed": args.plan_seed, "plan_from": args.plan_from,
-               "free_space": args.free_space, "blocked_cost": args.blocked_cost,
+               "free_space": args.free_space,
                "insertion_path": args.insertion_path, "insertion_set": args.insertion_set,
                "held_mode": args.held_mode, "time_limit": args.time_limit,
                "per_scene": [{k: r[k] for k in ("seed", "outcome", "time_to_base",

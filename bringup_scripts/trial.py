@@ -388,7 +388,7 @@ class TrialRunner:
         goal = PackObject.Goal(pack_pose=plan.pack_pose,
                                collision_objects=list(plan.collision_objects),
                                time_limit=float(time_limit), scene_id=scene.scene_id,
-                               plan_cost=float(plan.cost),
+                               plan_cost=float(plan.cost), blocked=bool(plan.blocked),
                                insertion_path=plan.insertion_path)
         with self._lock:
             self._metrics = FailureMetrics(held=scene.object_to_pack.name,

@@ -18,8 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-OUTCOMES = {0: "running", 1: "success", 2: "timeout", 3: "force_failure", 4: "object_detached",
-            5: "aborted"}  # packitin_msgs/TaskStatus.OUTCOME_*
+from packitin_mpc.goal import Outcome
+
+# packitin_msgs/TaskStatus.OUTCOME_* -> name, as the MPC's goal life cycle names them
+OUTCOMES = {int(outcome): outcome.label for outcome in Outcome}
 
 
 def quaternion_angle(a, b) -> float:

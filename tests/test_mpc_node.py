@@ -114,12 +114,12 @@ class Client:
 
     def send(self, position=PACK, time_limit: float = 0.0, scene_id: str = "",
              collision_objects: tuple[str, ...] = (), plan_cost: float = 0.0,
-             insertion_path: InsertionPath | None = None):
+             insertion_path: InsertionPath | None = None, blocked: bool = False):
         """Send a goal; returns its goal handle (accepted or not)."""
         assert self.action.wait_for_server(timeout_sec=20.0), "no /pack_object server"
         goal = PackObject.Goal(pack_pose=PoseStamped(), time_limit=float(time_limit),
                                scene_id=scene_id, collision_objects=list(collision_objects),
-                               plan_cost=float(plan_cost),
+                               plan_cost=float(plan_cost), blocked=bool(blocked),
                                insertion_path=insertion_path or InsertionPath())
         goal.pack_pose.header.frame_id = "world"
         p = goal.pack_pose.pose.position
@@ -493,17 +493,19 @@ def test_uninformed_physics_plans_without_objects_or_their_states(in_process_gra
     assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
 
 
-def test_a_goal_costing_more_than_blocked_cost_is_blocked_with_a_rigid_hold(in_process_graph,
-                                                                            tmp_path):
+@pytest.mark.parametrize("held_mode", ["rigid", "suction"])
+def test_a_goal_the_planner_marked_blocked_is_blocked_with_a_rigid_hold_only(in_process_graph,
+                                                                             tmp_path, held_mode):
+    """The plan's blocked fact travels with the goal, whatever its cost."""
     graph = in_process_graph
     start_hardware(graph, tmp_path)
-    mpc = start_mpc(graph, held_mode="rigid", blocked_cost=0.5)
+    mpc = start_mpc(graph, held_mode=held_mode)
     client = Client(graph)
     wait_ready(graph, mpc)
-    for plan_cost, blocked in ((0.4, False), (0.6, True), (0.0, False)):
-        handle = client.send(plan_cost=plan_cost)
+    for plan_cost, blocked in ((0.4, False), (0.0, True), (5.0, False)):
+        handle = client.send(plan_cost=plan_cost, blocked=blocked)
         assert handle.accepted
-        assert mpc.mpc.blocked == blocked, plan_cost
+        assert mpc.mpc.blocked == (blocked and held_mode == "rigid"), (plan_cost, blocked)
         handle.cancel_goal_async()
         assert client.result(handle, timeout=10.0).status == GoalStatus.STATUS_CANCELED
 
@@ -562,15 +564,14 @@ def test_the_console_script_reads_the_yaml_and_stops_on_a_bad_file_with_one_line
 
 
 def test_goals_ending_differently_one_after_the_other_each_publish_their_outcome(
-        in_process_graph):
+        in_process_graph, tmp_path):
     """A timeout then a success in one node: the final status of each is published (the
     'goal ended' log once switched severity at one call site, which rclpy refuses with a
     ValueError, and the success's status was lost)."""
-    from geometry_msgs.msg import Pose
-
+    from packitin_mpc.goal import GoalSettings, Outcome, PackingGoal, Placement
     from packitin_mpc.mpc_node import Episode
-    from packitin_mpc.task import PackingTask
 
+    start_hardware(in_process_graph, tmp_path)
     node = start_mpc(in_process_graph)
     outcomes = []
     listener = in_process_graph.create_node("status_listener")
@@ -578,12 +579,14 @@ def test_goals_ending_differently_one_after_the_other_each_publish_their_outcome
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
     in_process_graph.wait_for(lambda: node.pub_status.get_subscription_count() > 0, 10,
                               "discovery")
+    in_process_graph.wait_for(lambda: node.mpc is not None, 20, "the MPC's model")
     pack = np.array([0.55, 0.0, 0.0625])
-    for outcome in (TaskStatus.OUTCOME_TIMEOUT, TaskStatus.OUTCOME_SUCCESS,
-                    TaskStatus.OUTCOME_TIMEOUT):
-        episode = Episode(request=None, pack_position=pack, pack_pose=Pose(),
-                          collision_objects=[], time_limit=1.0, task=PackingTask(pack, ()))
-        assert node._end(episode, outcome, "test")
+    for outcome in (Outcome.TIMEOUT, Outcome.SUCCESS, Outcome.TIMEOUT):
+        episode = Episode(request=None)
+        episode.goal = PackingGoal(node.mpc, Placement(pack, None, ()), GoalSettings(1.0),
+                                   on_end=lambda _goal, end, e=episode: node._on_end(e, end))
+        assert episode.goal.end(outcome, "test")
+        assert not episode.goal.end(Outcome.ABORTED, "twice")  # one end per goal
         assert episode.done.is_set()
     in_process_graph.wait_for(lambda: len(outcomes) >= 3, 10, "three final statuses")
     assert outcomes[-3:] == [TaskStatus.OUTCOME_TIMEOUT, TaskStatus.OUTCOME_SUCCESS,

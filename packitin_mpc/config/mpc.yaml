@@ -47,11 +47,6 @@ mpc:
       service: /plan_placement     # asked, asynchronously, from where the objects are now
       strategy: physics_informed   # or random (the Uninformed Pose baseline's)
       timeout: 60.0                # s of wall time for the answer, else the pose is kept
-    blocked_cost: 0.1              # a goal whose plan_cost is above it is blocked (the planner
-                                   # expects the object to stay up there: 0.1 is a descent
-                                   # 1 cm up at w_z = 10): with a rigid hold, the INSERTs that
-                                   # retry after a stall plan without the container's objects;
-                                   # 0 = never
     time_limit: 20.0               # s of sim time when a goal's time_limit is 0 (the paper's)
     continue_to_done: false        # false: succeed and hold at FINE-TUNE (the paper's success)
     log_throttle: 2.0              # s between two warnings of the same kind

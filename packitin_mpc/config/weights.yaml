@@ -48,42 +48,17 @@ scales:
   path: 1.0
   control: 10.0
 or_decay_steps: 800          # Z: 800 x 6 ms = 4.8 s
-# Deviations from the paper's Table, measured in closed loop against the emulator:
-# - rjl running weight 0.01 instead of 0.1: with quadratic norms over 100 steps, 0.1 held the
-#   carton 3-4 cm short of the pre-pack pose (joint 7 starts 0.8 rad from its midpoint);
-# - FINE_TUNE rjv 0.02 / 1.0 instead of 0: without any velocity cost the wrist spun freely.
-# - yaw, added: the planner's pose has a yaw and G is what collides at that yaw, but the paper's
-#   residuals leave the held object's yaw free; on generated scenes the carton arrived at the
-#   HOME yaw, up to 90 degrees off (a 63 x 90 mm footprint turned), onto other objects.
-# - wall_clearance, added (weight 1 in every stage; the room the planner leaves the housing,
-#   `tool_radius`, is 4 mm, so a pack pose itself costs nothing): with the suction pump and the
-#   40 N stop (`mpc_trials.py --seeds 0-47 --held-mode suction --force-limit 40`) 22 of 48
-#   packed against 18, force stops 7 against 16 (the housing on a rim at up to 233 N), more
-#   suction releases (11 against 5); in `ideal` 31 of seeds 0-39 against 32. Its weight at
-#   0.1 left housings 1-2 mm from the wall and on the rim; an ee_force weight of 1 in PRE_PACK
-#   besides (a retry lifts among the objects and walls) packed 26 of 40 in `ideal`: not kept.
-# - approach_height, added (weight 1 in PRE_PACK, the first PRE-PACK only; scale 1 cm): the
-#   pre-pack pose has the carton's bottom below the walls' top, and a carton that came down 2-3
-#   cm beside it rested on a wall's rim (or a tall neighbour) until the time ran out.
-# - velocity_limit, added (weight 1 in PRE_PACK, scale 0.5 rad/s): the first plans of a large
-#   yaw turn spun joint 7 at up to 7 rad/s (the Panda's limit is 2.61). With each plan reaching
-#   the robot 0.07-0.15 s after its state (the graph in real time on a loaded machine), the
-#   robot jumped that far into plans made for where it had been and the arm was thrown about
-#   (4x the velocity limits, torques at their limits, the carton 0.7 m off; the graph's fault
-#   tests with the planner's fallback answer of seed 4). At scale 0.25 the hinge was too stiff
-#   for one iteration a cycle (the same turn went unstable again at 0.1 s); in INSERT (weight 1
-#   there too) the ROS-free loop lost 3 more of seeds 0-22, so it is off in INSERT and FINE_TUNE.
-# Measured and kept at the paper's value: INSERT ee_force 0.1 / 0.1 instead of 1 / 1 packed 76
-# of seeds 0-99 in the ROS-free loop against 74 (and reached the base sooner), but through the
-# graph the same 26 of seeds 0-39 (docs/experiments.md) at twice the mean EE force.
-# - insert_retry_factors ee_force 0, added: every failure of the ROS-free loop on the 100
-#   reachable scenes (`mpc_trials.py --scenes 100 --plan-seed scene --plan-from settled
-#   --free-space reachable`, 88 packed) had stalled its INSERT 3 times at 8-70 N of EE force,
-#   held back by that cost, and Uninformed Physics (no objects, so no force to pay) packed 6 of
-#   the graph's 12 failures with the same pack poses. On the 44 scenes with a retry, factor 1
-#   (the paper's weights on every try) packed 32, 0.1 packed 36, 0 packed 38 and lost none of
-#   the 32. A first INSERT is the paper's; only a goal that stalled pushes without the cost,
-#   and only with a rigid hold (the MPC's held_mode): a suction cup let go under it.
+# Deviations from the paper's Table, each with its reason and measurement in docs/design.md
+# (#deviations) and docs/experiments.md:
+# - rjl running 0.01 (not 0.1): 0.1 held the carton 3-4 cm short of the pre-pack pose;
+# - FINE_TUNE rjv 0.02 / 1.0 (not 0): without a velocity cost the wrist spun freely;
+# - yaw, added: G is what collides at the planner's yaw, and the carton arrived at HOME's;
+# - wall_clearance, added (1 everywhere): the suction housing on a wall's rim was force-stopped;
+# - approach_height, added (1 in the first PRE-PACK): a carton beside the spot rested on a rim;
+# - velocity_limit, added (1 in PRE-PACK only): late plans of a yaw turn threw the arm about;
+# - INSERT path, added: goals with an insertion path follow it;
+# - insert_retry_factors ee_force 0, added: a stalled rigid-hold goal retries without the force
+#   cost (a suction cup let go under it; held_mode rigid only).
 insert_retry_factors:
   ee_force: 0.0
 stages:

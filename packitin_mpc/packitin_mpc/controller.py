@@ -4,13 +4,13 @@
 the Uninformed Physics baseline), the optimiser and the task stages. `plan(state)` takes the
 measured arm state and object states, advances the stage, warm-starts from the shifted previous
 solution, runs one iLQR iteration and returns the trajectory for the hardware's PD + FF loop.
-`ClosedLoop` runs it against the ROS-free emulator in lockstep, for tests and benchmarks.
+A goal's life cycle around it is goal.PackingGoal; closed_loop.ClosedLoop runs it against the
+ROS-free emulator in lockstep, for tests and benchmarks.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -19,12 +19,10 @@ import numpy as np
 from packitin_core import panda
 from packitin_core.paths import InsertionPath
 from packitin_core.scene import Scene
-from packitin_core.world import PUMP_DETACHED, World, nominal_options
+from packitin_core.world import World, nominal_options
 from packitin_mpc.costs import Weights, load_weights
 from packitin_mpc.ilqr import ILQR, IterationStats
 from packitin_mpc.task import (
-    DONE,
-    FINE_TUNE,
     INSERT,
     PackingTask,
     StageThresholds,
@@ -37,36 +35,25 @@ HELD_MODES = ("suction", "rigid")
 class MPCOptions:
     horizon: int = 100                 # T
     timestep: float = 0.006            # dt of the model
-    # Derivatives every k-th step. 20 rather than 10: the same 74 of 100 generated scenes
-    # packed in the ROS-free closed loop, and iterations in contact 1.27x faster (bench_mpc).
+    # Derivatives every k-th step: 20 packs as many as 10 in 1/1.27 of the time (experiments.md).
     derivative_interval: int = 20
     threads: int = 2
     uninformed_physics: bool = False   # baseline: the container's objects removed from the model
     # How the tool holds the object: "suction" (it lets go under a pull or a moment) or "rigid".
-    # Only a rigid hold takes the weights' insert_retry_factors: a retry pushing without the EE
-    # force cost packed 8 of 20 `realistic` scenes, releasing 9 (2 Nm about the tip), against
-    # 11 and 5 with the force cost.
+    # Only a rigid hold takes the weights' insert_retry_factors: a suction cup let go under them.
     held_mode: str = "suction"
     iterations_per_cycle: int = 1
     thresholds: StageThresholds = field(default_factory=StageThresholds)
     # "slide": the container's objects only translate in the model; "free": they also rotate
     # (simulated; the optimiser state keeps their positions only).
     object_joints: str = "slide"
-    # Contact dimensionality in the model: 3, no torsional friction. The objects only translate
-    # here, so it had little to resist but the carton's spin; a step in contact is 0.92x, an
-    # iteration 0.94-0.99x (bench_mpc, two sittings), and the ROS-free loop packs as many (see
-    # docs/experiments.md). 0: the catalogue's condim 4, as the emulator has it.
+    # Contact dimensionality in the model: 3, no torsional friction (the objects only translate
+    # here): a cheaper step, and the loop packs as many. 0: the catalogue's condim 4.
     contact_condim: int = 3
     # An INSERT that follows an insertion path plans it without the container's objects: the
     # path already came from their physics (the search's free bodies), which this model's
     # cannot reproduce, so it would only argue with it.
     path_blind: bool = True
-
-
-def is_blocked(plan_cost: float, blocked_cost: float) -> bool:
-    """Whether a goal of this plan cost is blocked (set_goal's `blocked`): its cost above
-    blocked_cost, when that is > 0 (0 = never)."""
-    return blocked_cost > 0.0 and plan_cost > blocked_cost
 
 
 @dataclass
@@ -267,95 +254,6 @@ class PackingMPC:
         efforts = np.vstack([optimizer.U, np.zeros((1, 7))])
         times = np.arange(self.options.horizon + 1) * dt
         return Plan(measured.time, times, q, qd, efforts, stage, stats, held)
-
-
-@dataclass
-class EpisodeResult:
-    outcome: str               # "success" (reached FINE_TUNE), "timeout", "force", "detached"
-    stage: str
-    execution_time: float      # s of sim time
-    final_distance: float      # m, held object to the pack pose
-    reached_fine_tune_at: float | None
-    mean_ee_force: float
-    cycles: int
-    mean_iteration_time: float
-    max_ee_force: float = 0.0  # N, largest external end-effector force of any step
-
-
-class ClosedLoop:
-    """PackingMPC driving the ROS-free emulator in lockstep: each cycle the emulator runs
-    `cycle` seconds with the previous plan while the next one is 'computed' from the state at
-    the cycle's start, as the asynchronous MPC does on the real system."""
-
-    def __init__(self, emulator, mpc: PackingMPC, cycle: float = 0.04, delayed: bool = True,
-                 sensor=None):
-        """delayed: a plan reaches the robot a cycle after the state it was made from (the
-        asynchronous MPC in real time); False: at once (the graph's lockstep hardware waits
-        for it). sensor: the object states come from `sensor.measure(emulator)` instead of
-        the ground truth, and `sensor.observe(emulator)` sees every physics step (mocap
-        through the estimator, say)."""
-        self.emulator, self.mpc, self.cycle = emulator, mpc, cycle
-        self.delayed, self.sensor = delayed, sensor
-
-    def measure(self) -> MeasuredState:
-        e, w = self.emulator, self.emulator.world
-        q, qd = w.arm_state()
-        if self.sensor is not None:
-            objects, velocities = self.sensor.measure(e)
-            return MeasuredState(e.time, q, qd, objects, velocities)
-        objects, velocities = {}, {}
-        for name, body in zip(w.object_names, w.object_bodies, strict=True):
-            objects[name] = w.object_pose(name)
-            v = np.zeros(6)
-            mujoco.mj_objectVelocity(w.model, w.data, mujoco.mjtObj.mjOBJ_BODY, int(body), v, 0)
-            velocities[name] = v
-        return MeasuredState(e.time, q, qd, objects, velocities)
-
-    def run(self, time_limit: float = 20.0, stop_at_fine_tune: bool = False,
-            on_cycle=None) -> EpisodeResult:
-        e = self.emulator
-        start = e.time
-        forces, iteration_times, cycles = [], [], 0
-        reached = None
-        plan = None
-        while e.time - start < time_limit:
-            measured = self.measure()
-            new_plan = self.mpc.plan(measured)
-            iteration_times.append(new_plan.stats.total_time)
-            if not self.delayed:
-                self._command(new_plan)
-            steps = int(round(self.cycle / e.model.opt.timestep))
-            for _ in range(steps):
-                e.step()
-                if self.sensor is not None:
-                    self.sensor.observe(e)
-                forces.append(float(np.linalg.norm(e.external_force)))
-                if e.force_stopped or e.pump.state == PUMP_DETACHED:
-                    break
-            plan = new_plan
-            if self.delayed:  # the new plan reaches the robot a cycle after its state
-                self._command(plan)
-            cycles += 1
-            if on_cycle is not None:
-                on_cycle(plan, e)
-            if plan.stage in (FINE_TUNE, DONE) and reached is None:
-                reached = e.time - start
-                if stop_at_fine_tune:
-                    break
-            if plan.stage == DONE or e.force_stopped or e.pump.state == PUMP_DETACHED:
-                break
-        held = self.mpc.held_position(self.mpc.full_state(self.measure()))
-        outcome = ("force" if e.force_stopped else "detached" if e.pump.state == PUMP_DETACHED
-                   else "success" if reached is not None else "timeout")
-        return EpisodeResult(outcome, self.mpc.task.stage, e.time - start,
-                             self.mpc.task.distance(held), reached,
-                             float(np.mean(forces)) if forces else 0.0, cycles,
-                             float(np.mean(iteration_times)) if iteration_times else math.nan,
-                             float(np.max(forces)) if forces else 0.0)
-
-    def _command(self, plan: Plan) -> None:
-        e = self.emulator
-        e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))
 
 
 def plan_points(plan: Plan) -> list[dict]:

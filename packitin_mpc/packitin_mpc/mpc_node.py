@@ -14,13 +14,14 @@ for goal checks). Executing a 500 Hz callback stream in the same process measure
 iterations (GIL and executor overhead); polling costs 0.15 ms a cycle. The low-rate inputs
 (/scene, /robot_status, /pump/state) and the action are ordinary callbacks.
 
-A goal ends with SUCCESS when the task reaches FINE-TUNE (the paper's success; with
-continue_to_done the node keeps going until DONE or the time limit), TIMEOUT after its time
-limit of sim time, FORCE_FAILURE when /robot_status reports a force stop, OBJECT_DETACHED when
-/pump/state reports the object lost, ABORTED on cancel, preemption by a new goal, a new scene or
-an optimiser error. After the end the node publishes one hold trajectory (the current joint
-positions, zero velocity and effort). The result's mean_ee_force averages the external_force
-of /robot_status (50 Hz from the hardware) over the goal.
+How a goal ends is goal.PackingGoal's (the ROS-free closed loop follows the same rules):
+SUCCESS when the task reaches FINE-TUNE (the paper's success; with continue_to_done the node
+keeps going until DONE or the time limit), TIMEOUT after its time limit of sim time,
+FORCE_FAILURE when /robot_status reports a force stop, OBJECT_DETACHED when /pump/state reports
+the object lost, ABORTED on cancel, preemption by a new goal, a new scene or an optimiser
+error. After the end the node publishes one hold trajectory (the current joint positions, zero
+velocity and effort). The result's mean_ee_force averages the external_force of /robot_status
+(50 Hz from the hardware) over the goal.
 
 Beyond the paper, an INSERT that stalls may get a new placement: with new_placements.max > 0
 the node asks /plan_placement (asynchronously: the optimiser thread goes on with the lift back
@@ -31,10 +32,10 @@ carries the pose it ended with (final_distance is measured to it) and how many t
 replaced. A refusal, no answer within new_placements.timeout or no planner at all keeps the
 goal's pose (a warning).
 
-Beyond the paper too, a goal whose plan_cost (the planner's J of its pose) is above
-blocked_cost is blocked: the planner expects the object to stay up there, as the model with
-the container's objects does, so with a rigid hold the INSERTs that retry after a stall plan
-without them (the Uninformed Physics model) and push down regardless.
+Beyond the paper too, a goal marked blocked (/plan_placement's blocked: its descent stayed
+up, the planner expects the object to stay up there, as the model with the container's objects
+does) has, with a rigid hold, the INSERTs that retry after a stall plan without them (the
+Uninformed Physics model) and push down regardless.
 
 A goal with an insertion_path (from /plan_placement's insertion search) has each of its INSERTs
 follow that path of the held object (the weights' path residual), tilted entries and sideways
@@ -85,6 +86,7 @@ from packitin_core.ros_util import (
     release_freed_memory,
     run_node,
     set_stamp,
+    to_pose,
 )
 from packitin_mpc import costs
 from packitin_mpc.controller import (
@@ -93,10 +95,17 @@ from packitin_mpc.controller import (
     MPCOptions,
     PackingMPC,
     Plan,
-    is_blocked,
     plan_points,
 )
 from packitin_mpc.costs import load_weights
+from packitin_mpc.goal import (
+    GoalEnd,
+    GoalSettings,
+    Outcome,
+    PackingGoal,
+    Placement,
+    PlacementAnswer,
+)
 from packitin_mpc.task import DONE, FINE_TUNE, INSERT, PRE_PACK, StageThresholds
 from packitin_msgs.action import PackObject
 from packitin_msgs.msg import (
@@ -113,11 +122,6 @@ from packitin_msgs.srv import PlanPlacement
 WORLD_FRAMES = ("", "world")
 STAGES = {PRE_PACK: TaskStatus.STAGE_PRE_PACK, INSERT: TaskStatus.STAGE_INSERT,
           FINE_TUNE: TaskStatus.STAGE_FINE_TUNE, DONE: TaskStatus.STAGE_DONE}
-OUTCOME_NAMES = {TaskStatus.OUTCOME_RUNNING: "running", TaskStatus.OUTCOME_SUCCESS: "success",
-                 TaskStatus.OUTCOME_TIMEOUT: "timeout",
-                 TaskStatus.OUTCOME_FORCE_FAILURE: "force failure",
-                 TaskStatus.OUTCOME_OBJECT_DETACHED: "object detached",
-                 TaskStatus.OUTCOME_ABORTED: "aborted"}
 IDLE_POLL = 0.05             # s of wall time between input polls while no goal runs
 REPLAN_WINDOW = 2.0          # s of wall time over which the replan rate is averaged
 HOLD_PERIOD = 0.1            # s of wall time between two holds while states are bad
@@ -171,51 +175,74 @@ class Latest:
 
 @dataclass
 class Episode:
-    """One accepted goal, from acceptance to its result."""
+    """One accepted goal in the node: its life cycle (PackingGoal) and the node's own
+    bookkeeping of inputs and the action, from acceptance to its result."""
 
     request: object                       # PackObject.Goal (the one the goal handle carries)
-    pack_position: np.ndarray
-    pack_pose: Pose
-    collision_objects: list[str]
-    time_limit: float
-    task: object                          # the PackingTask set_goal made for this goal
+    goal: PackingGoal | None = None
     goal_handle: object = None
-    start_time: float | None = None       # s (sim): the first cycle's state stamp
     planned_from: float | None = None     # s (sim): the stamp of the last state planned from
     planned_at: float = field(default_factory=time.monotonic)  # s (wall) of that cycle
     frame_waits: int = 0                  # plans that waited for their moment's mocap frame
     frame_waited_for: float = math.nan    # s (sim): the joint stamp last counted there
-    execution_time: float = 0.0
-    stage: str = PRE_PACK
-    reached_fine_tune: bool = False
-    held_position: np.ndarray | None = None
     # The joints of the last cycle with good states: where bad states hold the arm. Kept per
     # goal: the last goal's (of a scene since reset, the arm elsewhere) would send it there.
     last_good_q: np.ndarray | None = None
-    force_sum: float = 0.0
-    force_count: int = 0
-    cancel_requested: bool = False
-    force_stop: str | None = None         # fault text once a force stop was reported
-    detached: str | None = None           # error text once the pump reported a detachment
-    outcome: int = TaskStatus.OUTCOME_RUNNING
-    message: str = ""
     done: threading.Event = field(default_factory=threading.Event)
-    new_placements: int = 0               # times the pack pose was replaced after a stall
-    placement_asked_for: object = None    # the task a new placement was last asked for
-    placement_future: object = None       # the pending /plan_placement call ...
-    placement_asked_at: float = 0.0       # ... and when it was sent (s, wall)
 
     @property
     def finished(self) -> bool:
-        return self.outcome != TaskStatus.OUTCOME_RUNNING
+        return self.goal is None or self.goal.finished
 
-    def distance(self) -> float:
-        if self.held_position is None:
-            return math.nan
-        return float(np.linalg.norm(self.held_position - self.pack_position))
 
-    def mean_force(self) -> float:
-        return self.force_sum / self.force_count if self.force_count else 0.0
+class ServicePlacements:
+    """New placements asked of /plan_placement (goal.PlacementSource), without waiting: a
+    refusal, a bad answer or none within the timeout is a problem that keeps the pose."""
+
+    def __init__(self, client, service: str, strategy: int, timeout: float, scene_id: str):
+        self.client, self.service, self.strategy = client, service, strategy
+        self.timeout, self.scene_id = timeout, scene_id
+        self.unavailable = f"no {service} service to ask for a new placement"
+        self._future, self._asked_at = None, 0.0
+
+    def ask(self, seed: int) -> bool:
+        if not self.client.service_is_ready():
+            return False
+        self._future = self.client.call_async(PlanPlacement.Request(
+            strategy=self.strategy, seed=seed, scene_id=self.scene_id))
+        self._asked_at = time.monotonic()
+        return True
+
+    def answer(self) -> PlacementAnswer | None:
+        future = self._future
+        if future is None:
+            return PlacementAnswer(None, "nothing was asked for")
+        if not future.done():
+            waited = time.monotonic() - self._asked_at
+            if waited <= self.timeout:
+                return None
+            self._future = None
+            future.cancel()
+            return PlacementAnswer(None, f"no new placement within {waited:.0f} s")
+        self._future = None
+        response = future.result() if future.exception() is None else None
+        if response is None:
+            return PlacementAnswer(None, f"the call failed ({future.exception()})")
+        if not response.success:
+            return PlacementAnswer(None, f"refused: {response.message}")
+        if response.pack_pose.header.frame_id not in WORLD_FRAMES:
+            return PlacementAnswer(None, f"its pose is in frame "
+                                         f"{response.pack_pose.header.frame_id!r}")
+        if response.scene_id != self.scene_id:
+            return PlacementAnswer(None, f"planned in scene {response.scene_id!r}, the model "
+                                         f"is of {self.scene_id!r}")
+        try:
+            position, orientation = pack_target(response.pack_pose.pose)
+        except ValueError as error:
+            return PlacementAnswer(None, str(error))
+        return PlacementAnswer(Placement(position, orientation,
+                                         tuple(response.collision_objects),
+                                         float(response.cost), bool(response.blocked)))
 
 
 def to_duration(seconds: float) -> Duration:
@@ -233,6 +260,12 @@ def pack_target(pose: Pose) -> tuple[np.ndarray, np.ndarray | None]:
     return position, orientation if np.linalg.norm(orientation) > 1e-6 else None
 
 
+def pack_pose(placement: Placement) -> Pose:
+    """The Pose of a placement (an all-zero orientation for one without a yaw)."""
+    quat = placement.quat if placement.quat is not None else np.zeros(4)
+    return to_pose(placement.position, quat)
+
+
 def default_weights_file() -> str:
     """The packaged weights: next to the sources (editable installs) or in share/."""
     if Path(costs.DEFAULT_WEIGHTS).is_file():
@@ -246,22 +279,24 @@ class MpcNode(Node):
     def __init__(self, **kwargs):
         super().__init__("mpc", **kwargs)
         p = lambda *a, **k: declare(self, *a, read_only=True, **k)
-        th = StageThresholds()
+        # Defaults from the dataclasses; config/mpc.yaml restates them for users.
+        options, th, goal = MPCOptions(), StageThresholds(), GoalSettings()
         self.params = dict(
-            horizon=p("horizon", 100, "T: model steps of the optimised trajectory", low=2,
-                      high=10000),
-            timestep=p("timestep", 0.006, "s, dt of the MPC's model (T dt = 0.6 s in the paper)",
-                       low=0.0005, high=0.05),
-            derivative_interval=p("derivative_interval", MPCOptions().derivative_interval,
+            horizon=p("horizon", options.horizon, "T: model steps of the optimised trajectory",
+                      low=2, high=10000),
+            timestep=p("timestep", options.timestep, "s, dt of the MPC's model (T dt = 0.6 s "
+                       "in the paper)", low=0.0005, high=0.05),
+            derivative_interval=p("derivative_interval", options.derivative_interval,
                                   "dynamics derivatives every k-th step, interpolated in "
                                   "between", low=1, high=10000),
-            threads=p("threads", 2, "threads for derivatives and rollouts", low=1, high=256),
-            iterations_per_cycle=p("iterations_per_cycle", 1, "iLQR iterations per published "
-                                   "trajectory", low=1, high=100),
-            uninformed_physics=p("uninformed_physics", False, "the Uninformed Physics baseline: "
-                                 "the container's objects are removed from the model and not "
-                                 "tracked"),
-            held_mode=p("held_mode", MPCOptions().held_mode, "how the tool holds the object, "
+            threads=p("threads", options.threads, "threads for derivatives and rollouts", low=1,
+                      high=256),
+            iterations_per_cycle=p("iterations_per_cycle", options.iterations_per_cycle,
+                                   "iLQR iterations per published trajectory", low=1, high=100),
+            uninformed_physics=p("uninformed_physics", options.uninformed_physics, "the "
+                                 "Uninformed Physics baseline: the container's objects are "
+                                 "removed from the model and not tracked"),
+            held_mode=p("held_mode", options.held_mode, "how the tool holds the object, "
                         "as the hardware's held_mode: suction (it can let go, so a stalled "
                         "INSERT's retries keep INSERT's weights) or rigid (they take the "
                         "weights' insert_retry_factors)", choices=HELD_MODES),
@@ -314,23 +349,19 @@ class MpcNode(Node):
             path_lag=p("thresholds.path_lag", th.path_lag, "m: a goal's insertion path waits "
                        "while the held object is further than this from it", low=1e-4,
                        high=1.0),
-            path_blind=p("path_blind", MPCOptions().path_blind, "an INSERT that follows an "
+            path_blind=p("path_blind", options.path_blind, "an INSERT that follows an "
                          "insertion path plans without the container's objects (the path "
                          "came from their physics)"),
-            blocked_cost=p("blocked_cost", 0.1, "a goal whose plan_cost is above it is blocked "
-                           "(the planner expects the object to stay up at its pose): with a "
-                           "rigid hold, the INSERTs that retry after a stall plan without the "
-                           "container's objects; 0 = never. 0.1 is what a pose whose descent "
-                           "stays 1 cm up costs (w_z = 10)", low=0.0, high=1e9),
-            time_limit=p("time_limit", 20.0, "s of sim time for a goal whose time_limit is 0 "
-                         "(the paper's 20 s)", low=0.01, high=1e6),
-            continue_to_done=p("continue_to_done", False, "after FINE-TUNE is reached (success), "
-                               "keep optimising until DONE or the time limit instead of "
-                               "finishing and holding"),
-            max_new_placements=p("new_placements.max", 0, "new placements asked of the "
-                                 "planner per goal, each after an INSERT stalls (the held "
-                                 "object goes on towards the new pose and its G); 0 = keep the "
-                                 "goal's pack pose (the paper)", low=0, high=100),
+            time_limit=p("time_limit", goal.time_limit, "s of sim time for a goal whose "
+                         "time_limit is 0 (the paper's 20 s)", low=0.01, high=1e6),
+            continue_to_done=p("continue_to_done", goal.continue_to_done, "after FINE-TUNE is "
+                               "reached (success), keep optimising until DONE or the time "
+                               "limit instead of finishing and holding"),
+            max_new_placements=p("new_placements.max", goal.max_new_placements, "new "
+                                 "placements asked of the planner per goal, each after an "
+                                 "INSERT stalls (the held object goes on towards the new pose "
+                                 "and its G); 0 = keep the goal's pack pose (the paper)",
+                                 low=0, high=100),
             placement_service=p("new_placements.service", "/plan_placement", "the "
                                 "PlanPlacement service asked for new placements"),
             placement_strategy=p("new_placements.strategy", "physics_informed", "how new "
@@ -455,8 +486,8 @@ class MpcNode(Node):
         if old is not None:
             with self._lock:
                 episode = self._episode
-            self._finish(episode, TaskStatus.OUTCOME_ABORTED,
-                         f"the scene changed (now {scene.scene_id})")
+            if episode is not None and episode.goal is not None:
+                episode.goal.end(Outcome.ABORTED, f"the scene changed (now {scene.scene_id})")
             old.close()
             del old
             release_freed_memory()
@@ -513,20 +544,18 @@ class MpcNode(Node):
     def _on_robot_status(self, msg: RobotStatus) -> None:
         with self._lock:
             episode = self._episode
-            if episode is None or episode.finished:
-                return
-            if msg.mode == RobotStatus.MODE_FORCE_STOP and episode.force_stop is None:
-                episode.force_stop = msg.fault or "the robot reported a force stop"
-            if episode.start_time is not None and math.isfinite(msg.external_force):
-                episode.force_sum += float(msg.external_force)
-                episode.force_count += 1
+        if episode is None or episode.finished:
+            return
+        if msg.mode == RobotStatus.MODE_FORCE_STOP:
+            episode.goal.force_stopped(msg.fault)
+        episode.goal.add_force(float(msg.external_force))
 
     def _on_pump(self, msg: PumpState) -> None:
         if msg.state == PumpState.STATE_DETACHED:
             with self._lock:
                 episode = self._episode
-                if episode is not None and not episode.finished and episode.detached is None:
-                    episode.detached = msg.error or "the pump lost the object"
+            if episode is not None and not episode.finished:
+                episode.goal.detached(msg.error)
 
     # ---- the action ----------------------------------------------------------------------------
     def _reject(self, text: str) -> GoalResponse:
@@ -546,8 +575,6 @@ class MpcNode(Node):
         if not math.isfinite(limit) or limit < 0:
             return self._reject(f"time_limit must be >= 0 s (0 = {self.params['time_limit']:g} "
                                 f"s), got {limit}")
-        if not math.isfinite(goal.plan_cost) or goal.plan_cost < 0:
-            return self._reject(f"plan_cost must be >= 0 (0 = not given), got {goal.plan_cost}")
         mpc = self.mpc
         if mpc is None:
             return self._reject("no scene yet (waiting for /scene)")
@@ -564,36 +591,46 @@ class MpcNode(Node):
             path = insertion_path_from_msg(goal.insertion_path)
         except ValueError as error:
             return self._reject(str(error))
+        placement = Placement(position, orientation, tuple(goal.collision_objects),
+                              float(goal.plan_cost), bool(goal.blocked), path)
+        settings = GoalSettings(
+            time_limit=limit if limit > 0 else float(self.params["time_limit"]),
+            continue_to_done=bool(self.params["continue_to_done"]),
+            max_new_placements=int(self.params["max_new_placements"]),
+            # A lockstep simulator waits for the next plan: waiting for a new placement too
+            # keeps the run the same from one run to the next (in real time the robot goes on
+            # lifting meanwhile).
+            wait_for_placement=float(self.params["min_state_advance"]) > 0.0)
+        placements = ServicePlacements(
+            self.placement_client, self.params["placement_service"],
+            PLACEMENT_STRATEGIES[self.params["placement_strategy"]],
+            float(self.params["placement_timeout"]), mpc.world.scene.scene_id)
+        episode = Episode(goal)
         with self._mpc_lock:
             if self.mpc is not mpc:
                 return self._reject("the scene changed while the goal arrived: send it again")
             try:
-                mpc.set_goal(position, list(goal.collision_objects), orientation,
-                             blocked=self._blocked(goal.plan_cost), path=path)
+                episode.goal = PackingGoal(
+                    mpc, placement, settings, placements,
+                    on_end=lambda _goal, end, e=episode: self._on_end(e, end),
+                    log=self.get_logger().info)
             except ValueError as error:
                 return self._reject(str(error))
-            task, blocked = mpc.task, mpc.blocked
-        episode = Episode(goal, position, goal.pack_pose.pose, list(goal.collision_objects),
-                          limit if limit > 0 else float(self.params["time_limit"]), task)
         with self._lock:
             previous = self._episode
             self._episode = episode
             self._episodes[id(goal)] = episode
-        if previous is not None and not previous.finished:
-            self._end(previous, TaskStatus.OUTCOME_ABORTED, "preempted by a new goal")
-        unknown = sorted(set(episode.collision_objects) - set(mpc.world.object_names))
+        if previous is not None and previous.goal is not None:
+            previous.goal.end(Outcome.ABORTED, "preempted by a new goal", hold=False)
+        unknown = sorted(set(goal.collision_objects) - set(mpc.world.object_names))
         self.get_logger().info(
             f"goal accepted: pack at {np.round(position, 3).tolist()}, G = "
-            f"{episode.collision_objects}, limit {episode.time_limit:g} s"
+            f"{list(goal.collision_objects)}, limit {settings.time_limit:g} s"
             + (f" (not in the model, ignored: {unknown})" if unknown else "")
             + (f"; each INSERT follows a {path.duration:.1f} s insertion path" if path else "")
-            + (f"; blocked (plan cost {goal.plan_cost:.3g}): retries insert without the "
-               f"objects" if blocked else ""))
+            + ("; blocked: retries insert without the objects" if mpc.blocked else ""))
         self._wake.set()
         return GoalResponse.ACCEPT
-
-    def _blocked(self, plan_cost: float) -> bool:
-        return is_blocked(plan_cost, float(self.params["blocked_cost"]))
 
     def _on_cancel(self, goal_handle) -> CancelResponse:
         with self._lock:
@@ -601,7 +638,7 @@ class MpcNode(Node):
             if episode is None or episode.request is not goal_handle.request \
                     or episode.finished:
                 return CancelResponse.REJECT
-            episode.cancel_requested = True
+        episode.goal.cancel()
         self._wake.set()
         return CancelResponse.ACCEPT
 
@@ -616,13 +653,11 @@ class MpcNode(Node):
                                      message="internal error: unknown goal")
         while not episode.done.wait(0.1):
             if not (self._running and self.context.ok()):
-                with self._lock:
-                    if not episode.finished:
-                        episode.outcome = TaskStatus.OUTCOME_ABORTED
-                        episode.message = "the MPC node is shutting down"
+                episode.goal.end(Outcome.ABORTED, "the MPC node is shutting down", hold=False)
                 break
+        goal = episode.goal
         try:
-            if episode.outcome == TaskStatus.OUTCOME_SUCCESS:
+            if goal.outcome == Outcome.SUCCESS:
                 goal_handle.succeed()
             elif goal_handle.is_cancel_requested:
                 goal_handle.canceled()
@@ -631,47 +666,40 @@ class MpcNode(Node):
         except RCLError:
             if self.context.ok():
                 raise  # only a shut-down context excuses a failed transition
-        with self._lock:  # a new placement may not change the pose under the result
-            result = PackObject.Result(outcome=episode.outcome, message=episode.message,
-                                       execution_time=float(episode.execution_time),
-                                       final_distance=episode.distance(),
-                                       mean_ee_force=float(episode.mean_force()),
-                                       collision_objects=list(episode.collision_objects),
-                                       new_placements=episode.new_placements)
-            result.pack_pose.header.frame_id = "world"
-            result.pack_pose.pose = episode.pack_pose
+        result = PackObject.Result(outcome=int(goal.outcome), message=goal.message,
+                                   execution_time=float(goal.execution_time),
+                                   final_distance=goal.distance(),
+                                   mean_ee_force=float(goal.mean_force()),
+                                   collision_objects=list(goal.placement.collision_objects),
+                                   new_placements=goal.new_placements)
+        result.pack_pose.header.frame_id = "world"
+        result.pack_pose.pose = pack_pose(goal.placement)
         return result
 
     # ---- ending a goal -------------------------------------------------------------------------
-    def _end(self, episode: Episode, outcome: int, message: str, hold: bool = False) -> bool:
-        """Record the end of an episode (once), hold the robot if asked, publish the final
-        status, then release the result; True when this call ended it."""
-        with self._lock:
-            if episode.finished:
-                return False
-            episode.outcome, episode.message = outcome, message
+    def _on_end(self, episode: Episode, end: GoalEnd) -> None:
+        """A goal ended (once, from any thread): hold the robot if asked, log, publish the
+        final status, then release the result."""
         try:
-            if hold:  # commanded before the result is out
+            if end.hold:  # commanded before the result is out
                 self._publish_hold(self._joints.get())
-            text = (f"goal ended: {OUTCOME_NAMES[outcome]}: {message} (stage {episode.stage}, "
-                    f"{episode.execution_time:.2f} s, distance {episode.distance():.3f} m"
+            goal = episode.goal
+            text = (f"goal ended: {end.outcome.label}: {end.message} (stage {goal.stage}, "
+                    f"{goal.execution_time:.2f} s, distance {goal.distance():.3f} m"
                     + (f"; {episode.frame_waits} plans waited for their moment's mocap frame"
                        if episode.frame_waits else "") + ")")
             # Two call sites: rclpy refuses a logging call site whose severity changes from one
             # call to the next (ValueError), which lost the status of a success after a timeout.
-            if outcome == TaskStatus.OUTCOME_SUCCESS:
+            if end.outcome == Outcome.SUCCESS:
                 self.get_logger().info(text)
             else:
                 self.get_logger().warn(text)
             self.pub_status.publish(self._status_message(episode, time_stamp=None))
+        except Exception:  # noqa: BLE001 - a context shut down: the result must still go out
+            if self.context.ok():
+                raise
         finally:
-            episode.done.set()  # even when publishing failed (a context shut down)
-        return True
-
-    def _finish(self, episode: Episode | None, outcome: int, message: str) -> None:
-        """End an episode (if still running) and hold the robot where it is."""
-        if episode is not None:
-            self._end(episode, outcome, message, hold=True)
+            episode.done.set()
 
     # ---- the optimiser thread ------------------------------------------------------------------
     def _optimiser_loop(self) -> None:
@@ -690,7 +718,8 @@ class MpcNode(Node):
                     return
                 self.get_logger().error(f"MPC cycle failed: {type(error).__name__}: {error}",
                                         throttle_duration_sec=1.0)
-                self._finish(episode, TaskStatus.OUTCOME_ABORTED, f"optimiser error: {error}")
+                if episode is not None and episode.goal is not None:
+                    episode.goal.end(Outcome.ABORTED, f"optimiser error: {error}")
                 continue
             if not ran:
                 time.sleep(BAD_STATE_RETRY)
@@ -729,31 +758,13 @@ class MpcNode(Node):
 
     def _cycle(self, episode: Episode) -> bool:
         """One MPC cycle; False when it was skipped (bad or missing state)."""
+        goal = episode.goal
         joints, objects = self._joints.get(), self._objects.get()
-        if episode.cancel_requested:
-            self._finish(episode, TaskStatus.OUTCOME_ABORTED, "canceled")
-            return True
-        if episode.force_stop is not None:
-            self._finish(episode, TaskStatus.OUTCOME_FORCE_FAILURE, episode.force_stop)
-            return True
-        if episode.detached is not None:
-            self._finish(episode, TaskStatus.OUTCOME_OBJECT_DETACHED, episode.detached)
-            return True
+        if goal.check(joints.stamp if joints is not None else math.nan):
+            return True  # ended by a cancel, a force stop, a detachment or the time limit
         mpc = self.mpc
-        if mpc is None or mpc.task is not episode.task:
+        if mpc is None or mpc is not goal.mpc or mpc.task is not goal.task:
             return False  # being replaced (a new goal or scene ends this episode)
-        if joints is not None and math.isfinite(joints.stamp):
-            with self._lock:
-                if episode.start_time is None:
-                    episode.start_time = joints.stamp
-            episode.execution_time = max(0.0, joints.stamp - episode.start_time)
-            if episode.execution_time >= episode.time_limit:
-                reached = " after reaching FINE-TUNE" if episode.reached_fine_tune else ""
-                outcome = TaskStatus.OUTCOME_SUCCESS if episode.reached_fine_tune \
-                    else TaskStatus.OUTCOME_TIMEOUT
-                self._finish(episode, outcome, f"time limit of {episode.time_limit:g} s reached"
-                             f"{reached} (stage {episode.stage})")
-                return True
         model_objects = mpc.world.object_names
         problem = self._check_state(joints, objects, model_objects)
         if problem is not None:
@@ -772,18 +783,7 @@ class MpcNode(Node):
         episode.last_good_q = joints.q.copy()
         self._last_hold = -math.inf
         advance = float(self.params["min_state_advance"])
-        if episode.placement_future is not None:
-            self._take_placement(episode, mpc)
-            if episode.placement_future is not None and advance > 0.0:
-                # A lockstep simulator waits for the next plan: waiting for the placement
-                # too keeps the run the same from one run to the next (in real time the
-                # robot goes on lifting meanwhile).
-                time.sleep(ADVANCE_POLL)
-                return True
-            mpc = self.mpc
-            if mpc is None or mpc.task is not episode.task:
-                return False
-        if advance > 0.0:
+        if advance > 0.0 and not goal.waiting:
             # Plan from the state the simulator waits at: joints min_state_advance on, and the
             # object states of that moment too (they come after the joint state: planned from
             # as they came, they lagged it by up to one estimator period).
@@ -807,122 +807,28 @@ class MpcNode(Node):
                 self._warn("advance_wait", f"no joint state {advance:g} s on with object states "
                            f"of its time within {ADVANCE_WAIT:g} s: planning from the latest "
                            f"anyway ({self.advance_waits_expired} so far)")
+
+        poses = {n: objects.poses[n] for n in model_objects}
+        velocities = {n: objects.velocities[n] for n in model_objects}
+        measured = MeasuredState(joints.stamp, joints.q, joints.qd, poses, velocities)
+        with self._mpc_lock:
+            if self.mpc is not mpc or mpc.task is not goal.task:
+                return True
+            plan = goal.plan(measured)
+        if plan is None:  # waiting for a new placement (lockstep), or ended meanwhile
+            time.sleep(ADVANCE_POLL)
+            return True
         episode.planned_from, episode.planned_at = joints.stamp, time.monotonic()
         if model_objects:
             self.object_lags.append(joints.stamp - objects.stamp)
             self.frame_lags.append(joints.stamp - objects.frame_stamp)
             if advance > 0.0 and objects.frame_stamp < joints.stamp - 1e-6:
                 self.frame_waits_expired += 1
-
-        poses = {n: objects.poses[n] for n in model_objects}
-        velocities = {n: objects.velocities[n] for n in model_objects}
-        measured = MeasuredState(joints.stamp, joints.q, joints.qd, poses, velocities)
-        with self._mpc_lock:
-            if self.mpc is not mpc or mpc.task is not episode.task:
-                return True
-            plan = mpc.plan(measured)
         self.cycles += 1
-        if plan.stage != episode.stage:
-            retry = episode.stage == INSERT and plan.stage == PRE_PACK
-            self.get_logger().info(
-                f"stage {episode.stage} -> {plan.stage}" + (
-                    f": INSERT stalled, lifting back to retry ({mpc.task.retries} of "
-                    f"{mpc.task.thresholds.max_retries})" if retry else "")
-                + f", held object at {np.round(plan.held_position, 3).tolist()}")
-        episode.stage, episode.held_position = plan.stage, plan.held_position
-        episode.reached_fine_tune |= plan.stage in (FINE_TUNE, DONE)
-        if not episode.reached_fine_tune:
-            self._ask_for_placement(episode, mpc)
-
-        finish = None
-        if plan.stage == DONE:
-            finish = ("the held object reached the container base (FINE-TUNE) and is within "
-                      "the fine-tune tolerance of the pack pose (DONE)")
-        elif plan.stage == FINE_TUNE and not self.params["continue_to_done"]:
-            finish = "the held object reached the container base (FINE-TUNE)"
-        if finish is None:
+        if not goal.finished:  # an ending plan is not sent: the end held the arm
             self._publish_plan(plan)
         self._publish_cycle(episode, plan)
-        if finish is not None:
-            self._finish(episode, TaskStatus.OUTCOME_SUCCESS, finish)
         return True
-
-    # ---- new placements after a stall -------------------------------------------------------
-    def _ask_for_placement(self, episode: Episode, mpc: PackingMPC) -> None:
-        """Once the task's INSERT has stalled, ask for a new placement (without waiting)."""
-        task = mpc.task
-        if task.stalls == 0 or episode.placement_asked_for is task \
-                or episode.placement_future is not None \
-                or episode.new_placements >= int(self.params["max_new_placements"]):
-            return
-        episode.placement_asked_for = task  # once per stalled task, answered or not
-        service = self.params["placement_service"]
-        if not self.placement_client.service_is_ready():
-            self._warn("new_placement", f"INSERT stalled, but no {service} service to ask for "
-                       f"a new placement: keeping the pack pose")
-            return
-        request = PlanPlacement.Request(
-            strategy=PLACEMENT_STRATEGIES[self.params["placement_strategy"]],
-            seed=episode.new_placements + 1, scene_id=mpc.world.scene.scene_id)
-        episode.placement_future = self.placement_client.call_async(request)
-        episode.placement_asked_at = time.monotonic()
-        self.get_logger().info(f"INSERT stalled: asking {service} for a new placement from "
-                               f"where the objects are now")
-
-    def _take_placement(self, episode: Episode, mpc: PackingMPC) -> None:
-        """Go on towards the asked-for placement once it is there (a refusal, a bad answer or
-        none within new_placements.timeout keeps the pack pose)."""
-        future = episode.placement_future
-        if future is None:
-            return
-        if not future.done():
-            waited = time.monotonic() - episode.placement_asked_at
-            if waited > float(self.params["placement_timeout"]):
-                episode.placement_future = None
-                future.cancel()
-                self.get_logger().warn(f"no new placement within {waited:.0f} s: keeping the "
-                                       f"pack pose")
-            return
-        episode.placement_future = None
-        response = future.result() if future.exception() is None else None
-        problem = None
-        if response is None:
-            problem = f"the call failed ({future.exception()})"
-        elif not response.success:
-            problem = f"refused: {response.message}"
-        elif response.pack_pose.header.frame_id not in WORLD_FRAMES:
-            problem = f"its pose is in frame {response.pack_pose.header.frame_id!r}"
-        elif response.scene_id != mpc.world.scene.scene_id:
-            problem = (f"planned in scene {response.scene_id!r}, the model is of "
-                       f"{mpc.world.scene.scene_id!r}")
-        elif episode.reached_fine_tune:
-            return  # the retry reached the base meanwhile: nothing to replace
-        if problem is None:
-            G = list(response.collision_objects)
-            with self._mpc_lock:
-                if self.mpc is not mpc or mpc.task is not episode.task or episode.finished:
-                    return  # the goal or the model went meanwhile
-                try:
-                    position, orientation = pack_target(response.pack_pose.pose)
-                    mpc.set_goal(position, G, orientation,
-                                 blocked=self._blocked(response.cost))
-                except ValueError as error:
-                    problem = str(error)
-                else:
-                    with self._lock:
-                        episode.task = mpc.task
-                        episode.pack_position = position
-                        episode.pack_pose = response.pack_pose.pose
-                        episode.collision_objects = G
-                        episode.new_placements += 1
-                        episode.stage = mpc.task.stage
-        if problem is not None:
-            self.get_logger().warn(f"new placement not used, keeping the pack pose: {problem}")
-            return
-        self.get_logger().info(
-            f"new placement {episode.new_placements} of {self.params['max_new_placements']}: "
-            f"pack at {np.round(episode.pack_position, 3).tolist()}, G = "
-            f"{episode.collision_objects}")
 
     # ---- output --------------------------------------------------------------------------------
     def _trajectory(self, stamp: float) -> JointTrajectory:
@@ -973,20 +879,24 @@ class MpcNode(Node):
         stamp = time_stamp if time_stamp is not None else (joints.stamp if joints else 0.0)
         set_stamp(msg.header.stamp, max(stamp, 0.0) if math.isfinite(stamp) else 0.0)
         msg.header.frame_id = "world"
-        if episode is None:
+        goal = episode.goal if episode is not None else None
+        if goal is None:
             msg.stage = TaskStatus.STAGE_IDLE
             msg.outcome = TaskStatus.OUTCOME_RUNNING
             return msg
-        msg.stage = STAGES[episode.stage]
-        msg.outcome = episode.outcome
-        msg.message = episode.message
-        msg.pack_pose = episode.pack_pose
-        msg.collision_objects = list(episode.collision_objects)
-        msg.distance_to_goal = episode.distance()
-        msg.execution_time = float(episode.execution_time)
+        msg.stage = STAGES[goal.stage]
+        msg.outcome = int(goal.outcome)
+        msg.message = goal.message
+        msg.pack_pose = pack_pose(goal.placement)
+        msg.collision_objects = list(goal.placement.collision_objects)
+        msg.distance_to_goal = goal.distance()
+        msg.execution_time = float(goal.execution_time)
         return msg
 
     def _publish_cycle(self, episode: Episode, plan: Plan) -> None:
+        goal = episode.goal
+        if goal.finished:  # its final status is out already
+            return
         self.pub_status.publish(self._status_message(episode, plan.start_time))
         s = plan.stats
         diagnostics = MpcDiagnostics(
@@ -1000,8 +910,8 @@ class MpcNode(Node):
         self.pub_diagnostics.publish(diagnostics)
         if episode.goal_handle is not None:
             episode.goal_handle.publish_feedback(PackObject.Feedback(
-                stage=STAGES[plan.stage], distance_to_goal=episode.distance(),
-                execution_time=float(episode.execution_time)))
+                stage=STAGES[plan.stage], distance_to_goal=goal.distance(),
+                execution_time=float(goal.execution_time)))
 
     # ---- shutdown ------------------------------------------------------------------------------
     def destroy_node(self):
@@ -1013,9 +923,8 @@ class MpcNode(Node):
         with self._lock:
             episode = self._episode
         if episode is not None and not episode.finished:
-            with self._lock:
-                episode.outcome = TaskStatus.OUTCOME_ABORTED
-                episode.message = "the MPC node is shutting down"
+            episode.goal.end(Outcome.ABORTED, "the MPC node is shutting down", hold=False)
+        if episode is not None:
             episode.done.set()
         with self._mpc_lock:
             if self.mpc is not None:

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from packitin_core.world import World, WorldOptions
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
+from packitin_mpc.closed_loop import ClosedLoop
+from packitin_mpc.controller import MPCOptions, PackingMPC
 from packitin_sim.emulator import Emulator
 from packitin_sim.scene_generator import generate_scene
 

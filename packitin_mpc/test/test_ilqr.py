@@ -6,7 +6,8 @@ import pytest
 from packitin_core.catalogue import load_catalogue
 from packitin_core.scene import upright_scene
 from packitin_core.world import World, WorldOptions, nominal_options
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
+from packitin_mpc.closed_loop import ClosedLoop
+from packitin_mpc.controller import MPCOptions, PackingMPC
 from packitin_mpc.costs import TaskTarget, load_weights
 from packitin_mpc.ilqr import ILQR
 from packitin_sim.emulator import Emulator

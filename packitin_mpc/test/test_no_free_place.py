@@ -7,7 +7,8 @@ import pytest
 
 from packitin_core.footprint import has_collision_free_placement
 from packitin_core.world import World, WorldOptions
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
+from packitin_mpc.closed_loop import ClosedLoop
+from packitin_mpc.controller import MPCOptions, PackingMPC
 from packitin_planner.insertion import InsertionSearch, InsertionSettings
 from packitin_planner.placement import PlacementPlanner
 from packitin_sim.emulator import Emulator

@@ -8,7 +8,8 @@ import pytest
 from packitin_core import panda
 from packitin_core.scene import upright_scene
 from packitin_core.world import World, WorldOptions
-from packitin_mpc.controller import ClosedLoop, MPCOptions, PackingMPC
+from packitin_mpc.closed_loop import ClosedLoop
+from packitin_mpc.controller import MPCOptions, PackingMPC
 from packitin_mpc.costs import (
     DEFAULT_WEIGHTS,
     JOINT_MID,

@@ -30,6 +30,7 @@ planner:
     descent_force: 10.0           # N
     descent_settle_steps: 10
     descent_tolerance: 0.003      # m
+    blocked_rise: 0.01            # m more up than that and the pose is blocked (response)
     # Beyond the paper: when every descent stays up, the 16 floor poses whose footprint overlaps
     # the objects' least (gaps a few millimetres wide that uniform samples miss) are scored and
     # brought down too, and the answer is the cheapest of all brought down (0 = off: the

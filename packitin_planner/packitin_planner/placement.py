@@ -152,6 +152,9 @@ class PlannerSettings:
     descent_force: float = 10.0  # N
     descent_settle_steps: int = 10
     descent_tolerance: float = 0.003  # m
+    # A pose whose descent stays more than this above the floor, beyond descent_tolerance, is
+    # blocked: the object is expected to stay up there (1 cm: J's 0.1 at w_z = 10).
+    blocked_rise: float = 0.01  # m
     # Beyond the paper: when every descended sample stays up (rises beyond descent_tolerance),
     # this many floor poses whose footprint overlaps the objects' floor shadows least
     # (snug_spots.snug_spots: the gaps a few lattice points wide that uniform samples miss) are
@@ -188,7 +191,7 @@ class PlannerSettings:
                 self.refine_elites, (int, np.integer)) or self.refine_elites < 1:
             problems.append(f"refine_elites must be an integer >= 1, got {self.refine_elites!r}")
         for name in ("refine_spread_xy", "refine_spread_yaw", "object_padding", "tool_radius",
-                     "descent_force", "descent_tolerance"):
+                     "descent_force", "descent_tolerance", "blocked_rise"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 problems.append(f"{name} must be finite and >= 0, got {value!r}")
@@ -238,6 +241,7 @@ class PlacementResult:
     displacement_cost: float
     lasting_penetrations: int
     descent_rise: float  # m the chosen sample stayed above the floor when brought down (nan: not)
+    blocked: bool  # its descent stayed up by more than blocked_rise (beyond descent_tolerance)
     descended: np.ndarray  # indices of the samples brought down (the descent_candidates
     #                        cheapest, then any fallback_candidates)
     initial_poses: dict[str, tuple[np.ndarray, np.ndarray]]  # placed objects, pre-settled
@@ -699,6 +703,8 @@ class PlacementPlanner:
             displacement_cost=float(evaluation.displacement_costs[best]),
             lasting_penetrations=int(evaluation.lasting_penetrations[best]),
             descent_rise=descent_rise, descended=probed,
+            blocked=bool(descent_rise - self.settings.descent_tolerance
+                         > self.settings.blocked_rise),  # nan (not descended): False
             initial_poses=self.poses_in(start_state), settled_poses=settled_poses,
             num_samples=samples, settle_steps=steps, seed=int(seed),
             planning_time=time.perf_counter() - start, notes=notes)

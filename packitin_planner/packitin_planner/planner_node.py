@@ -66,7 +66,8 @@ PATH_POINT_EVERY = 10  # search steps per path point: 40 ms apart, finer than th
 _COST_PARAMETERS = ("num_samples", "settle_steps", "weights", "beta", "penetration_threshold",
                     "refine_fraction", "refine_elites", "refine_spread_xy", "refine_spread_yaw",
                     "tool_radius", "descent_candidates", "descent_speed", "descent_force",
-                    "descent_settle_steps", "descent_tolerance", "fallback_candidates")
+                    "descent_settle_steps", "descent_tolerance", "blocked_rise",
+                    "fallback_candidates")
 
 
 class PlannerNode(Node):
@@ -123,6 +124,10 @@ class PlannerNode(Node):
                                    "come down from its start", low=0, high=1000),
             descent_tolerance=p("descent_tolerance", defaults.descent_tolerance, "m a descent "
                                 "may end above the floor at no cost", low=0.0, high=0.1),
+            blocked_rise=p("blocked_rise", defaults.blocked_rise, "m a descent may end above "
+                           "the floor beyond descent_tolerance before the pose is blocked (the "
+                           "response's blocked: the object is expected to stay up there)",
+                           low=0.0, high=1.0),
             fallback_candidates=p("fallback_candidates", defaults.fallback_candidates, "when "
                                   "every descent stays up: how many snug floor poses (least "
                                   "overlap with the objects' footprints) are scored and brought "
@@ -214,6 +219,7 @@ class PlannerNode(Node):
             descent_force=float(values["descent_force"]),
             descent_settle_steps=int(values["descent_settle_steps"]),
             descent_tolerance=float(values["descent_tolerance"]),
+            blocked_rise=float(values["blocked_rise"]),
             fallback_candidates=int(values["fallback_candidates"]))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -287,6 +293,7 @@ class PlannerNode(Node):
         response.pack_pose.pose = to_pose(result.pack_pos, result.pack_quat)
         response.collision_objects = list(result.collision_objects)
         response.cost = float(result.cost)
+        response.blocked = bool(result.blocked)
         response.samples_evaluated = result.samples_evaluated
         if request.insertion_path:
             try:

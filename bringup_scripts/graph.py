@@ -1,11 +1,13 @@
 """Start and stop the PackItIn node graph: as separate processes, or in one process for tests.
 
-    graph.py [--params graph.yaml] [--record BAG_DIR]     # start everything, Ctrl-C stops it
+    graph.py [--target sim|robot] [--params overrides.yaml] [--record BAG_DIR]   # Ctrl-C stops it
 
-The graph is the hardware emulator, the estimator, the planner and the MPC (and, with
---record, the recorder). Every node reads its package's YAML file; `graph.yaml`-style overrides
-are {node: {parameter: value}}. The graph is up when /plan_placement answers, the /pack_object
-action server exists and object estimates flow.
+The graph (config/graph.yaml) is the estimator, the planner and the MPC over the hardware
+emulator (`sim`, on its /clock, in a ROS domain of its own) or over the franka bridge (`robot`,
+on the wall clock, in the caller's ROS_DOMAIN_ID, that of franka_ros2), and with --record the
+recorder. Every node reads its package's YAML file; overrides are {node: {parameter: value}}.
+The graph is up when /plan_placement answers, the /pack_object action server exists and object
+estimates flow.
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ import ros_isolation  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 
 
+GRAPH_YAML = Path(__file__).resolve().parent / "config" / "graph.yaml"
+TARGETS = ("sim", "robot")
+
+
 @dataclass(frozen=True)
 class NodeSpec:
     name: str           # the node's name (and the key of its overrides)
@@ -32,13 +38,26 @@ class NodeSpec:
     sim_time: bool      # runs on /clock
 
 
-NODES = (
-    NodeSpec("hardware", "packitin_hardware", REPO / "packitin_sim/config/hardware.yaml", False),
-    NodeSpec("estimator", "packitin_estimator",
-             REPO / "packitin_estimator/config/estimator.yaml", True),
-    NodeSpec("planner", "packitin_planner", REPO / "packitin_planner/config/planner.yaml", True),
-    NodeSpec("mpc", "packitin_mpc", REPO / "packitin_mpc/config/mpc.yaml", True),
-)
+def graph_nodes(target: str = "sim", path: Path = GRAPH_YAML) -> tuple[NodeSpec, ...]:
+    """The nodes of a target of config/graph.yaml; ValueError for an unknown target."""
+    import yaml
+
+    targets = yaml.safe_load(path.read_text())
+    if target not in targets:
+        raise ValueError(f"unknown target {target!r}; {path.name} has {sorted(targets)}")
+    return tuple(NodeSpec(name, spec["executable"], REPO / spec["params"],
+                          bool(spec["use_sim_time"]))
+                 for name, spec in targets[target]["nodes"].items())
+
+
+def uses_own_domain(target: str, path: Path = GRAPH_YAML) -> bool:
+    """Whether a target runs in a random ROS domain of its own (else the caller's)."""
+    import yaml
+
+    return yaml.safe_load(path.read_text())[target]["domain"] == "isolated"
+
+
+NODES = graph_nodes("sim")  # the simulated graph: the demo's, the benchmark's and the tests'
 
 
 def _literal(value) -> str:
@@ -53,28 +72,28 @@ def node_argv(spec: NodeSpec, overrides: dict | None = None) -> list[str]:
     argv = [str(Path(sys.executable).parent / spec.executable), "--ros-args",
             "--params-file", str(spec.params_file)]
     settings = dict(overrides or {})
-    if spec.sim_time:
-        settings.setdefault("use_sim_time", True)
+    settings.setdefault("use_sim_time", spec.sim_time)
     for key, value in settings.items():
         argv += ["-p", f"{key}:={_literal(value)}"]
     return argv
 
 
 def start_processes(processes: ros_isolation.NodeProcesses, overrides: dict | None = None,
-                    record: Path | None = None, custom_data: dict | None = None) -> None:
+                    record: Path | None = None, custom_data: dict | None = None,
+                    nodes: tuple[NodeSpec, ...] = NODES) -> None:
     """Start every node of the graph (and the recorder) as its own process.
 
     custom_data: the bag's metadata custom_data entries (run id, scene, seed, method)."""
     overrides = overrides or {}
-    unknown = set(overrides) - {spec.name for spec in NODES}
+    unknown = set(overrides) - {spec.name for spec in nodes}
     if unknown:
         raise ValueError(f"overrides for unknown nodes {sorted(unknown)}; the graph has "
-                         f"{[spec.name for spec in NODES]}")
+                         f"{[spec.name for spec in nodes]}")
     if record is not None:  # first, so that it sees everything from the start
         custom = [f"{key}={value}" for key, value in (custom_data or {}).items()]
         processes.start("recorder", [sys.executable, str(REPO / "bringup_scripts/recorder.py"),
                                      "--out", str(record), "--custom", *custom])
-    for spec in NODES:
+    for spec in nodes:
         processes.start(spec.name, node_argv(spec, overrides.get(spec.name)))
 
 
@@ -146,6 +165,9 @@ def wait_until_up(context=None, timeout: float = 60.0, cancelled=lambda: False,
 
 def main() -> int:
     parser = argparse.ArgumentParser(description="Start the PackItIn graph; Ctrl-C stops it.")
+    parser.add_argument("--target", choices=TARGETS, default="sim",
+                        help="the emulator (sim, the default) or a real Panda through the "
+                             "franka bridge (robot); config/graph.yaml")
     parser.add_argument("--params", type=Path, help="YAML of {node: {parameter: value}}")
     parser.add_argument("--record", type=Path, help="record every topic into this bag folder")
     parser.add_argument("--logs", type=Path, default=Path("out/graph_logs"))
@@ -159,7 +181,11 @@ def main() -> int:
         except (OSError, yaml.YAMLError) as error:
             print(f"graph: cannot read {args.params}: {error}", file=sys.stderr)
             return 2
-    domain = ros_isolation.isolate_this_process()
+    nodes = graph_nodes(args.target)
+    if uses_own_domain(args.target):
+        domain = ros_isolation.isolate_this_process()
+    else:  # the robot's graph: franka_ros2's domain, still never off this machine
+        domain = ros_isolation.isolate_this_process(ros_isolation.join_graph_locally())
     env = ros_isolation.isolated_ros_env(domain_id=domain)
     import rclpy
 
@@ -171,7 +197,7 @@ def main() -> int:
     try:
         with ros_isolation.NodeProcesses(env, args.logs) as processes:
             try:
-                start_processes(processes, overrides, args.record)
+                start_processes(processes, overrides, args.record, nodes=nodes)
                 wait_until_up(node.context, cancelled=lambda: bool(stop))
             except (ValueError, TimeoutError) as error:
                 print(f"graph: {error} (logs in {args.logs})", file=sys.stderr)

@@ -87,3 +87,25 @@ def test_ctrl_c_stops_the_bringup_script(tmp_path):
     assert logs == ["estimator", "hardware", "mpc", "planner"]
     for log in (tmp_path / "logs").glob("*.log"):  # every node ended cleanly, not in a crash
         assert "Traceback" not in log.read_text(), f"{log.name}:\n{log.read_text()[-2000:]}"
+
+
+def test_the_robot_target_runs_the_same_nodes_over_the_bridge_on_the_wall_clock():
+    """One YAML (config/graph.yaml) starts the simulated graph and the robot's the same way."""
+    sim, robot = graph.graph_nodes("sim"), graph.graph_nodes("robot")
+    assert [s.name for s in sim] == ["hardware", "estimator", "planner", "mpc"]
+    assert [s.name for s in robot] == ["franka_bridge", "estimator", "planner", "mpc"]
+    for spec in sim + robot:
+        assert spec.params_file.is_file(), spec
+    for spec in robot:
+        argv = graph.node_argv(spec, {"dry_run": True} if spec.name == "franka_bridge" else None)
+        assert argv[argv.index("--params-file") + 1] == str(spec.params_file)
+        assert "use_sim_time:=false" in argv, argv
+    estimator = {s.name: s for s in sim}["estimator"]
+    assert "use_sim_time:=true" in graph.node_argv(estimator)
+    assert graph.uses_own_domain("sim") and not graph.uses_own_domain("robot")
+    try:
+        graph.graph_nodes("moon")
+    except ValueError as error:
+        assert "moon" in str(error) and "robot" in str(error)
+    else:
+        raise AssertionError("an unknown target was accepted")

@@ -81,37 +81,51 @@ class EstimatorNode(Node):
     def __init__(self, **kwargs):
         super().__init__("estimator", **kwargs)
         p = lambda *a, **k: declare(self, *a, **k)
+        defaults = EstimatorConfig()  # config/estimator.yaml restates them for users
         self.params = dict(
             rate=p("rate", 60.0, "Hz (node clock) at which estimates are published", low=0.1,
                    high=1000.0, read_only=True),
-            timestep=p("timestep", 0.002, "s, physics step of the estimator's model",
+            timestep=p("timestep", defaults.timestep, "s, physics step of the estimator's model",
                        low=0.0005, high=0.01, read_only=True),
-            lost_timeout=p("lost_timeout", 0.1, "s without a fresh valid mocap measurement "
+            lost_timeout=p("lost_timeout", defaults.lost_timeout,
+                           "s without a fresh valid mocap measurement "
                            "after which a body counts as lost (predicted)", low=0.001,
                            high=10.0),
-            max_extrapolation=p("max_extrapolation", 0.05, "s the arm is extrapolated past "
+            max_extrapolation=p("max_extrapolation", defaults.max_extrapolation,
+                                "s the arm is extrapolated past "
                                 "its latest joint state", low=0.0, high=1.0),
-            max_gap=p("max_gap", 0.5, "s; a longer jump in input time is not integrated",
+            max_gap=p("max_gap", defaults.max_gap,
+                      "s; a longer jump in input time is not integrated",
                       low=0.01, high=100.0),
-            velocity_window=p("velocity_window", 0.1, "s of measurements to which an "
+            velocity_window=p("velocity_window", defaults.velocity_window,
+                              "s of measurements to which an "
                               "observed object's velocity is fitted", low=0.001, high=1.0),
-            rest_speed=p("rest.speed", 0.02, "m/s; slower observed objects are at rest",
+            rest_speed=p("rest.speed", defaults.rest_speed,
+                         "m/s; slower observed objects are at rest",
                          low=0.0, high=1.0),
-            rest_deadband=p("rest.deadband", 0.001, "m an object at rest may seem to move "
+            rest_deadband=p("rest.deadband", defaults.rest_deadband,
+                            "m an object at rest may seem to move "
                             "(mocap noise) before the model follows", low=0.0, high=0.05),
-            rest_angle_deadband=p("rest.angle_deadband", 0.01, "rad, the same for its "
+            rest_angle_deadband=p("rest.angle_deadband", defaults.rest_angle_deadband,
+                                  "rad, the same for its "
                                   "orientation", low=0.0, high=0.5),
-            settle_time=p("settle_time", 0.3, "s a hidden object stays simulated after the "
+            settle_time=p("settle_time", defaults.settle_time,
+                          "s a hidden object stays simulated after the "
                           "robot or a moving object touched it", low=0.0, high=10.0),
-            quaternion_tolerance=p("quaternion_tolerance", 0.01, "| |q| - 1 | beyond which a "
+            quaternion_tolerance=p("quaternion_tolerance", defaults.quaternion_tolerance,
+                                   "| |q| - 1 | beyond which a "
                                    "measured orientation is dropped", low=1e-6, high=0.5),
-            reacquire_blend=p("reacquire.blend_time", 0.5, "s of soft contacts for an object "
+            reacquire_blend=p("reacquire.blend_time", defaults.reacquire_blend,
+                              "s of soft contacts for an object "
                               "just seen again", low=0.0, high=5.0),
-            reacquire_timeconst=p("reacquire.timeconst", 0.2, "s, contact time constant "
+            reacquire_timeconst=p("reacquire.timeconst", defaults.reacquire_timeconst,
+                                  "s, contact time constant "
                                   "(solref) during the blend", low=0.002, high=5.0),
-            max_linear_speed=p("max_linear_speed", 1.0, "m/s cap on predicted objects",
+            max_linear_speed=p("max_linear_speed", defaults.max_linear_speed,
+                               "m/s cap on predicted objects",
                                low=0.01, high=100.0),
-            max_angular_speed=p("max_angular_speed", 20.0, "rad/s cap on predicted objects",
+            max_angular_speed=p("max_angular_speed", defaults.max_angular_speed,
+                                "rad/s cap on predicted objects",
                                 low=0.1, high=1000.0),
             joint_names=p("joint_names", list(panda.JOINT_NAMES), "the 7 arm joints, in "
                           "order (franka: panda_joint1..7 or fr3_joint1..7)"),

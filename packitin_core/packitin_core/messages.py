@@ -126,6 +126,8 @@ def insertion_path_to_msg(path: InsertionPath, reached_base: bool = False,
         times=[float(t) for t in path.times],
         positions=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in path.positions],
         z_axes=[Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2])) for v in path.zaxes],
+        forces=[] if path.forces is None else [
+            Vector3(x=float(f[0]), y=float(f[1]), z=float(f[2])) for f in path.forces],
         reached_base=bool(reached_base), max_push=float(max_push),
         search_time=float(search_time))
 
@@ -136,9 +138,13 @@ def insertion_path_from_msg(msg) -> InsertionPath | None:
     n = len(msg.times)
     if n == 0 and not msg.positions and not msg.z_axes:
         return None
-    if len(msg.positions) != n or len(msg.z_axes) != n:
-        raise ValueError(f"the insertion path has {n} times, {len(msg.positions)} positions "
-                         f"and {len(msg.z_axes)} z axes: they must be as many")
+    if len(msg.positions) != n or len(msg.z_axes) != n or len(msg.forces) not in (0, n):
+        raise ValueError(f"the insertion path has {n} times, {len(msg.positions)} positions, "
+                         f"{len(msg.z_axes)} z axes and {len(msg.forces)} forces: they must be "
+                         f"as many (no forces: none known)")
+    forces = (np.array([[f.x, f.y, f.z] for f in msg.forces], float).reshape(n, 3)
+              if len(msg.forces) else None)
     return InsertionPath(np.asarray(msg.times, float),
                          np.array([[q.x, q.y, q.z] for q in msg.positions], float).reshape(n, 3),
-                         np.array([[v.x, v.y, v.z] for v in msg.z_axes], float).reshape(n, 3))
+                         np.array([[v.x, v.y, v.z] for v in msg.z_axes], float).reshape(n, 3),
+                         forces)

@@ -11,11 +11,14 @@ import numpy as np
 @dataclass(frozen=True)
 class InsertionPath:
     """The held object's pose along an insertion, from the pre-pack pose down: times (n,) s
-    from the INSERT's start, its centre (n, 3) and z axis (n, 3), world frame."""
+    from the INSERT's start, its centre (n, 3) and z axis (n, 3), world frame; and the push
+    (n, 3) N, world frame, that the search's drive exerted on the tool there beyond carrying
+    it (None: not known)."""
 
     times: np.ndarray
     positions: np.ndarray
     zaxes: np.ndarray
+    forces: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         times, positions, zaxes = (np.asarray(a, float) for a in
@@ -29,6 +32,11 @@ class InsertionPath:
         object.__setattr__(self, "times", times)
         object.__setattr__(self, "positions", positions)
         object.__setattr__(self, "zaxes", zaxes)
+        if self.forces is not None:
+            forces = np.asarray(self.forces, float)
+            if forces.shape != (n, 3) or not np.all(np.isfinite(forces)):
+                raise ValueError("an insertion path's forces must be (n, 3) finite numbers")
+            object.__setattr__(self, "forces", forces)
 
     @property
     def duration(self) -> float:
@@ -42,3 +50,10 @@ class InsertionPath:
         zaxis_xy = np.column_stack([np.interp(t, self.times, self.zaxes[:, k])
                                     for k in range(2)])
         return positions, zaxis_xy
+
+    def force_at(self, t: np.ndarray) -> np.ndarray:
+        """The push (len(t), 3) at times t, held at the ends; zeros when none is known."""
+        t = np.asarray(t, float)
+        if self.forces is None:
+            return np.zeros((len(t), 3))
+        return np.column_stack([np.interp(t, self.times, self.forces[:, k]) for k in range(3)])

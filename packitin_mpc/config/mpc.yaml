@@ -11,6 +11,8 @@ mpc:
     uninformed_physics: false      # the Uninformed Physics baseline: no container objects
     path_blind: true               # INSERTs that follow an insertion path plan without the
                                    # container's objects (the path came from their physics)
+    path_feedforward: 0.0          # their plans' efforts add this times the search's push
+                                   # along the path (0 = off)
     held_mode: suction             # how the tool holds the object (as the hardware's): suction
                                    # can let go, so a stalled INSERT's retries keep INSERT's
                                    # weights; rigid: they take weights.yaml's

@@ -54,6 +54,11 @@ class MPCOptions:
     # path already came from their physics (the search's free bodies), which this model's
     # cannot reproduce, so it would only argue with it.
     path_blind: bool = True
+    # An INSERT that follows an insertion path with its search's pushes adds this times the
+    # push (J_tip^T F, F the drive's force at the path's time) to the plan's efforts: the
+    # model without the objects predicts no resistance, so its plan alone pushes with only the
+    # tracking error's stiffness. 0 = off.
+    path_feedforward: float = 0.0
 
 
 @dataclass
@@ -121,6 +126,7 @@ class PackingMPC:
         self._blind = None
         self.blocked = False
         self._blind_active = False  # whether the last cycle planned without the objects
+        self._jac_data: mujoco.MjData | None = None  # for the path's pushes
 
     def _world(self, include_objects: bool) -> World:
         o = self.options
@@ -219,6 +225,26 @@ class PackingMPC:
         mujoco.mj_kinematics(self.world.model, d)
         return d.xpos[self.world.held_body].copy()
 
+    def _path_push(self, q: np.ndarray) -> np.ndarray:
+        """Joint torques (len(q), 7) that push the tool tip with the path's drive force at
+        each planned step's path time (the arm's Jacobian at the planned joints)."""
+        w, task = self.world, self.task
+        if self._jac_data is None:
+            self._jac_data = mujoco.MjData(w.model)
+        d = self._jac_data
+        forces = task.path.force_at(task.path_time + self.options.timestep * np.arange(len(q)))
+        jacp = np.zeros((3, w.model.nv))
+        torques = np.zeros((len(q), 7))
+        for k in range(len(q)):
+            if not np.any(forces[k]):
+                continue
+            d.qpos[w.arm_qpos] = q[k]
+            mujoco.mj_kinematics(w.model, d)
+            mujoco.mj_comPos(w.model, d)
+            mujoco.mj_jacSite(w.model, d, jacp, None, w.tip_site)
+            torques[k] = jacp[:, w.arm_dof].T @ forces[k]
+        return torques
+
     def plan(self, measured: MeasuredState) -> Plan:
         if self.task is None:
             raise RuntimeError("no goal: call set_goal first")
@@ -252,6 +278,8 @@ class PackingMPC:
             stats = optimizer.iterate(x0, target)
         q, qd = optimizer.planned_arm()
         efforts = np.vstack([optimizer.U, np.zeros((1, 7))])
+        if stage == INSERT and self.task.path is not None and self.options.path_feedforward:
+            efforts += self.options.path_feedforward * self._path_push(q)
         times = np.arange(self.options.horizon + 1) * dt
         return Plan(measured.time, times, q, qd, efforts, stage, stats, held)
 

@@ -349,6 +349,10 @@ class MpcNode(Node):
             path_lag=p("thresholds.path_lag", th.path_lag, "m: a goal's insertion path waits "
                        "while the held object is further than this from it", low=1e-4,
                        high=1.0),
+            path_feedforward=p("path_feedforward", options.path_feedforward, "an INSERT "
+                               "that follows an insertion path adds this times the search's "
+                               "push along it to the plan's efforts (0 = off)", low=0.0,
+                               high=10.0),
             path_blind=p("path_blind", options.path_blind, "an INSERT that follows an "
                          "insertion path plans without the container's objects (the path "
                          "came from their physics)"),
@@ -384,6 +388,7 @@ class MpcNode(Node):
             uninformed_physics=bool(prm["uninformed_physics"]), held_mode=prm["held_mode"],
             iterations_per_cycle=int(prm["iterations_per_cycle"]),
             path_blind=bool(prm["path_blind"]),
+            path_feedforward=float(prm["path_feedforward"]),
             thresholds=StageThresholds(
                 float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
                 float(prm["base_tolerance"]), float(prm["fine_tune_tolerance"]),

@@ -116,6 +116,8 @@ class InsertionMotion:
     object_positions: np.ndarray   # (n, 3) the held object's centre as simulated
     object_quats: np.ndarray       # (n, 4)
     object_zaxes: np.ndarray       # (n, 3)
+    drive_forces: np.ndarray       # (n, 3) N, world: the drive's push on the tool (gravity
+    #                                compensated), what the arm must add to carry it so
     cost: float
     reached_base: bool
     height_above_pack: float       # m, at the end
@@ -134,7 +136,7 @@ class InsertionMotion:
         """The held object's path, one point in `every` steps (and the last)."""
         index = np.unique(np.append(np.arange(0, len(self.times), every), len(self.times) - 1))
         return InsertionPath(self.times[index], self.object_positions[index],
-                             self.object_zaxes[index])
+                             self.object_zaxes[index], self.drive_forces[index])
 
     def target_at(self, t: float) -> np.ndarray:
         """The tip's target (x, y, z, yaw, tilt_x, tilt_y) at time t (held at the ends)."""
@@ -379,7 +381,7 @@ class InsertionSearch:
                             for k, v in scores.items()}
             if best is None or scores["cost"][top] < best[1]:
                 best = (full[top].copy(), float(scores["cost"][top]), states[top].copy(),
-                        {k: v[top] for k, v in scores.items()})
+                        {k: v[top] for k, v in scores.items()}, sensors[top, :, :3].copy())
             elite = candidates[order[:s.elites]]
             mean = elite.mean(axis=0)
             std = np.maximum(elite.std(axis=0), 0.1 * np.array(
@@ -387,7 +389,7 @@ class InsertionSearch:
             history.append({"iteration": iteration, "best": float(scores["cost"][top]),
                             "elite_mean": float(np.mean(scores["cost"][order[:s.elites]])),
                             "reached": int(scores["reached"].sum())})
-        knots, cost, path, parts = best
+        knots, cost, path, parts, forces = best
         drive = path[:, self._drive_qpos]
         centre, _ = self.object_pose_from_drive(drive)
         quats = np.zeros((len(drive), 4))
@@ -400,7 +402,7 @@ class InsertionSearch:
         return InsertionMotion(
             knots=knots, knot_times=knot_times,
             times=(np.arange(len(drive)) + 1) * s.timestep, object_positions=centre,
-            object_quats=quats, object_zaxes=rotation[:, :, 2].copy(),
+            object_quats=quats, object_zaxes=rotation[:, :, 2].copy(), drive_forces=forces,
             cost=cost, reached_base=bool(parts["reached"]),
             height_above_pack=float(parts["height"]), xy_error=float(parts["xy"]),
             tilt=float(parts["tilt"]), disturbance=float(parts["disturbance"]),

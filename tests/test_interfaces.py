@@ -56,6 +56,11 @@ def test_task_status_stages_and_outcomes_are_distinct_and_ordered():
                 TaskStatus.OUTCOME_FORCE_FAILURE, TaskStatus.OUTCOME_OBJECT_DETACHED,
                 TaskStatus.OUTCOME_ABORTED}
     assert len(outcomes) == 6
+    from packitin_mpc.goal import Outcome  # the one ROS-free outcome type, mapped by value
+
+    assert {o.name: int(o) for o in Outcome} == {
+        n.removeprefix("OUTCOME_"): getattr(TaskStatus, n) for n in dir(TaskStatus)
+        if n.startswith("OUTCOME_")}
 
 
 def test_mocap_frame_has_a_validity_flag_per_body():

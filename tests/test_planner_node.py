@@ -274,7 +274,9 @@ def test_an_insertion_path_comes_with_the_plan_when_asked_for(in_process_graph):
     assert response.success, response.message
     path = response.insertion_path
     assert response.pack_pose.pose == plain.pack_pose.pose  # the same plan, with a path
-    assert len(path.times) == len(path.positions) == len(path.z_axes) >= 2
+    assert len(path.times) == len(path.positions) == len(path.z_axes) == len(path.forces) >= 2
+    pushes = [math.hypot(f.x, f.y, f.z) for f in path.forces]
+    assert max(pushes) <= path.max_push + 1e-6 and all(map(math.isfinite, pushes))
     assert np.all(np.diff(path.times) > 0) and path.search_time > 0.0
     start, end = (np.array([p.x, p.y, p.z]) for p in (path.positions[0], path.positions[-1]))
     pack, _ = from_pose(response.pack_pose.pose)

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from packitin_core.catalogue import load_catalogue
@@ -71,3 +72,29 @@ def test_repeated_names_and_zero_quaternions_are_refused():
     orientation.w = orientation.x = orientation.y = orientation.z = 0.0
     with pytest.raises(ValueError, match="quaternion"):
         scene_from_description(msg)
+
+
+def test_an_insertion_path_survives_its_message_with_or_without_pushes():
+    from packitin_core.messages import insertion_path_from_msg, insertion_path_to_msg
+    from packitin_core.paths import InsertionPath
+
+    times = np.array([0.0, 0.5, 1.0])
+    positions = np.array([[0.5, 0.0, 0.2], [0.5, 0.01, 0.15], [0.5, 0.02, 0.07]])
+    zaxes = np.tile([0.0, 0.0, 1.0], (3, 1))
+    forces = np.array([[0.0, 0.0, 0.0], [1.0, -2.0, -8.0], [0.0, 0.0, -25.0]])
+    for pushes in (forces, None):
+        path = InsertionPath(times, positions, zaxes, pushes)
+        msg = insertion_path_to_msg(path, reached_base=True, max_push=25.0)
+        back = insertion_path_from_msg(msg)
+        assert np.allclose(back.positions, positions) and np.allclose(back.times, times)
+        if pushes is None:
+            assert back.forces is None and not np.any(back.force_at([0.7]))
+        else:
+            assert np.allclose(back.forces, forces)
+            assert np.allclose(back.force_at([0.75]), [[0.5, -1.0, -16.5]])
+    msg = insertion_path_to_msg(InsertionPath(times, positions, zaxes, forces))
+    msg.forces = msg.forces[:2]
+    with pytest.raises(ValueError, match="2 forces"):
+        insertion_path_from_msg(msg)
+    with pytest.raises(ValueError, match="forces"):
+        InsertionPath(times, positions, zaxes, forces[:, :2])

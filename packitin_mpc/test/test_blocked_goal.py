@@ -2,6 +2,7 @@
 the INSERTs that retry after a stall plan without the container's objects; everything else
 plans with them, except the INSERTs that follow an insertion path (path_blind)."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -79,3 +80,29 @@ def test_an_insert_that_follows_a_path_plans_without_the_objects_when_path_blind
     mpc.set_goal(PACK, ["tomato_can"])  # no path: the objects' model
     assert cycle(mpc, INSERT, 0).stage == INSERT and not mpc.planning_blind
     mpc.close()
+
+
+def test_the_paths_push_is_added_to_an_inserts_efforts_as_jacobian_transpose_force():
+    """path_feedforward: J_tip^T F along the plan, F the search's push at each step's time."""
+    push = np.array([0.0, 5.0, -20.0])
+    path = InsertionPath(np.array([0.0, 1.0]), np.array([PACK + [0, 0, 0.12], PACK]),
+                         np.tile([0.0, 0.0, 1.0], (2, 1)), np.tile(push, (2, 1)))
+    efforts = {}
+    for gain in (0.0, 1.0):
+        mpc = PackingMPC(SCENE, MPCOptions(held_mode="rigid", threads=1, path_feedforward=gain))
+        mpc.set_goal(PACK, [], path=path)
+        plan = cycle(mpc, INSERT, 0)
+        efforts[gain] = plan.efforts
+        if gain:
+            expected = mpc._path_push(plan.positions)
+            w, d = mpc.world, mujoco.MjData(mpc.world.model)  # J^T F at the first step
+            d.qpos[w.arm_qpos] = plan.positions[0]
+            mujoco.mj_kinematics(w.model, d)
+            mujoco.mj_comPos(w.model, d)
+            jacp = np.zeros((3, w.model.nv))
+            mujoco.mj_jacSite(w.model, d, jacp, None, w.tip_site)
+            first = jacp[:, w.arm_dof].T @ push
+        mpc.close()
+    added = efforts[1.0] - efforts[0.0]
+    assert np.allclose(added, expected, atol=1e-9) and np.abs(expected).max() > 1.0
+    assert np.allclose(added[0], first, atol=1e-9)

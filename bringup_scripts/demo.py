@@ -92,6 +92,13 @@ def main(argv: list[str] | None = None) -> int:
     if bag.exists():
         import shutil
 
+        # Only a previous demo's bag (its metadata and MCAP files) is replaced, and it is said.
+        ours = bag.is_dir() and (bag / "metadata.yaml").is_file() and all(
+            p.name == "metadata.yaml" or p.suffix == ".mcap" for p in bag.iterdir())
+        if not ours:
+            fail(f"{bag} exists and is not a bag of an earlier demo: move it or give --out "
+                 f"another folder", 2)
+        print(f"demo: replacing the earlier run's bag in {bag}", flush=True)
         shutil.rmtree(bag)
     out.mkdir(parents=True, exist_ok=True)
     scene_file = None

@@ -76,3 +76,14 @@ def test_a_bad_time_limit_exits_with_one_line_and_starts_nothing(tmp_path, limit
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().count("\n") == 0 and "--time-limit" in proc.stderr
     assert not out.exists()
+
+
+def test_a_bag_folder_that_is_not_a_demos_is_kept_and_the_demo_stops_with_one_line(tmp_path):
+    out = tmp_path / "demo"
+    (out / "bag").mkdir(parents=True)
+    keep = out / "bag" / "notes.txt"
+    keep.write_text("mine")
+    proc = _run([str(SCRIPTS / "demo.py"), "--out", str(out)], timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and "not a bag of an earlier demo" in proc.stderr
+    assert keep.read_text() == "mine"

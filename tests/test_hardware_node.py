@@ -344,6 +344,9 @@ def test_the_console_script_runs_with_the_yaml_parameters(process_graph):
     ("held_mode:=glue", "held_mode='glue' must be one of ['suction', 'rigid']"),
     ("timestep:=5.0", "Parameter timestep out of range"),
     ("scene_file:=/nonexistent/scene.yaml", "No such file or directory"),
+    ("controller.kp:=[600.0,600.0,600.0,600.0,250.0,150.0,-50.0]", "controller.kp must be 7 "
+     "finite numbers > 0"),
+    ("controller.kd:=[50.0,50.0,50.0,50.0,30.0,25.0,.nan]", "controller.kd 7 finite numbers"),
 ])
 def test_a_bad_parameter_stops_the_node_with_one_readable_line(parameter, says):
     result = subprocess.run([HARDWARE_EXE, "--ros-args", "-p", parameter],

@@ -9,6 +9,7 @@ Jacobians of the dynamics derivatives; the others are analytic.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,7 +56,14 @@ def _components(name: str) -> int:
 def load_weights(path: str | Path | None = None) -> Weights:
     """Read and check a weights file (default: the packaged config/weights.yaml)."""
     path = Path(path) if path else DEFAULT_WEIGHTS
-    data = yaml.safe_load(path.read_text())
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path}: cannot be read ({error})") from None
+    except yaml.YAMLError as error:  # the line and column, not a traceback
+        raise ValueError(f"{path}: not valid YAML: {' '.join(str(error).split())}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: must be a mapping with stages, scales, ...")
     stages = {}
     for stage in STAGES:
         entry = (data.get("stages") or {}).get(stage)
@@ -66,7 +74,8 @@ def load_weights(path: str | Path | None = None) -> Weights:
             if name in OPTIONAL_RESIDUALS and name not in entry:
                 running[name] = terminal[name] = np.zeros(_components(name))
                 continue
-            if name not in entry or not {"w", "w_f"} <= set(entry[name]):
+            if name not in entry or not isinstance(entry[name], dict) \
+                    or not {"w", "w_f"} <= set(entry[name]):
                 raise ValueError(f"{path}: stages.{stage}.{name} needs w and w_f")
             n = _components(name)
             for key, out in (("w", running), ("w_f", terminal)):
@@ -77,7 +86,11 @@ def load_weights(path: str | Path | None = None) -> Weights:
                                      f"non-negative numbers")
                 out[name] = value
         stages[stage] = StageWeights(running, terminal)
-    scales = {name: float((data.get("scales") or {}).get(key, 1.0))
+    given = data.get("scales") or {}
+    if not isinstance(given, dict) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in given.values()):
+        raise ValueError(f"{path}: scales must map residual names to numbers")
+    scales = {name: float(given.get(key, 1.0))
               for name, key in (("pos_x", "pos"), ("pos_y", "pos"), ("pos_z", "pos"),
                                 ("upright", "upright"), ("yaw", "yaw"),
                                 ("ee_force", "ee_force"), ("rjl", "rjl"),
@@ -86,17 +99,21 @@ def load_weights(path: str | Path | None = None) -> Weights:
                                 ("wall_clearance", "wall_clearance"),
                                 ("approach_height", "approach_height"), ("path", "path"),
                                 ("control", "control"))}
-    if any(s <= 0 for s in scales.values()):
-        raise ValueError(f"{path}: scales must be positive")
+    if not all(math.isfinite(s) and s > 0 for s in scales.values()):
+        raise ValueError(f"{path}: scales must be positive finite numbers")
     factors = data.get("insert_retry_factors") or {}
     if not isinstance(factors, dict) or not set(factors) <= set(RESIDUALS):
         raise ValueError(f"{path}: insert_retry_factors must map residual names to factors")
     retry_factors = {}
     for name, value in factors.items():
-        if not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not 0.0 <= value <= 1.0:
             raise ValueError(f"{path}: insert_retry_factors.{name} must be in [0, 1]")
         retry_factors[name] = float(value)
-    return Weights(stages, scales, int(data.get("or_decay_steps", 800)), retry_factors)
+    decay = data.get("or_decay_steps", 800)
+    if isinstance(decay, bool) or not isinstance(decay, int) or decay < 1:
+        raise ValueError(f"{path}: or_decay_steps must be an integer >= 1, got {decay!r}")
+    return Weights(stages, scales, decay, retry_factors)
 
 
 @dataclass(frozen=True)

@@ -219,6 +219,10 @@ class HardwareNode(Node):
         kp, kd = np.asarray(prm["kp"], float), np.asarray(prm["kd"], float)
         if kp.shape != (7,) or kd.shape != (7,):
             raise ValueError("controller.kp and controller.kd need 7 values each")
+        if not (np.all(np.isfinite(kp)) and np.all(np.isfinite(kd)) and np.all(kp > 0)
+                and np.all(kd >= 0)):  # a negative or NaN gain throws the arm about
+            raise ValueError(f"controller.kp must be 7 finite numbers > 0 and controller.kd 7 "
+                             f"finite numbers >= 0, got kp {kp.tolist()}, kd {kd.tolist()}")
         limit = float(prm["force_limit"])
         config = ControllerConfig(kp=kp, kd=kd, command_timeout=float(prm["command_timeout"]),
                                   command_delay=float(prm["command_delay"]),

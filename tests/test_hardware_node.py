@@ -20,6 +20,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 import ros_isolation
 from packitin_core import panda
+from packitin_core.ros_util import to_time
 from packitin_msgs.msg import MocapFrame, ObjectStateArray, PumpState, RobotStatus, SceneDescription
 from packitin_msgs.srv import RenderImage, ResetScene, SetPump, SetSpeedFactor, StepSimulation
 from packitin_sim.hardware_node import HardwareNode
@@ -63,8 +64,9 @@ class Probe:
         client = self.node.create_client(kind, name)
         return self.graph.call(client, request, timeout=timeout)
 
-    def send(self, names, positions_list, times, stamp_now=True):
+    def send(self, names, positions_list, times, stamp_now=True, stamp=0.0):
         msg = JointTrajectory(joint_names=list(names))
+        msg.header.stamp = to_time(stamp)
         for positions, t in zip(positions_list, times, strict=True):
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(v) for v in positions],
@@ -130,6 +132,18 @@ def test_malformed_trajectories_are_rejected_and_the_robot_holds(hardware, names
     probe.send(NAMES, [target], [0.5])
     probe.graph.wait_for(lambda: np.abs(probe.q() - target).max() < 0.02, 30,
                          "a valid command after the rejected one")
+
+
+def test_a_trajectory_stamped_far_ahead_of_the_clock_is_refused(hardware):
+    """(In lockstep it would let physics run unwatched until its stamp.)"""
+    node, probe = hardware
+    q0 = probe.q()
+    before = node._rejections
+    probe.send(NAMES, [panda.HOME_QPOS + 0.3], [0.5], stamp=probe.sim_time() + 1e6)
+    probe.graph.wait_for(lambda: node._rejections > before, 10, "the refusal")
+    time.sleep(0.5)
+    assert np.abs(probe.q() - q0).max() < 1e-3
+    assert node.last_command_stamp < probe.sim_time() + 1.0
 
 
 def test_pause_and_step(hardware):

@@ -20,6 +20,7 @@ hardware:
       kp: [100.0, 100.0, 100.0, 100.0, 100.0, 60.0, 60.0]
       kd: [75.0, 75.0, 75.0, 75.0, 20.0, 12.0, 12.0]
       command_timeout: 0.25    # s without a new trajectory: hold position
+      max_future: 0.1          # s a trajectory's stamp may be ahead of the clock
       command_delay: 0.0       # s after its stamp that a trajectory takes effect (lockstep
                                # benchmarks: lockstep_lead, a plan's time to compute)
     safety:

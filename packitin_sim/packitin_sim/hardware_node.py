@@ -102,6 +102,8 @@ class HardwareNode(Node):
                  "PD velocity gains per joint, Nms/rad (the paper's)"),
             command_timeout=p("controller.command_timeout", 0.25, "s of sim time without a new "
                               "trajectory before the robot holds position", low=0.001, high=10.0),
+            max_future=p("controller.max_future", 0.1, "s a trajectory's stamp may be ahead "
+                         "of the clock (later ones are refused)", low=0.0, high=10.0),
             command_delay=p("controller.command_delay", 0.0, "s of sim time after its stamp "
                             "that a trajectory takes effect (on arrival if later): in lockstep, "
                             "lockstep_lead makes each plan act a cycle after the state it was "
@@ -449,6 +451,12 @@ class HardwareNode(Node):
                 if age > self.emulator.config.command_timeout:
                     raise TrajectoryError(
                         f"stale: stamped {age:.3f} s ago, more than controller.command_timeout")
+                # One stamped ahead of the clock was not planned from any state the robot had,
+                # and in lockstep it would let physics run on unwatched until that time.
+                if -age > float(self.params["max_future"]):
+                    raise TrajectoryError(
+                        f"stamped {-age:.3f} s ahead of the clock ({now:.3f} s), more than "
+                        f"controller.max_future")
             except TrajectoryError as error:
                 self._rejections += 1
                 self.get_logger().warn(

@@ -210,6 +210,45 @@ def test_reset_to_another_scene_and_refusal_of_a_bad_file(hardware, tmp_path):
     assert response.success and response.scene.source_file == str(saved)
 
 
+def test_a_reset_to_a_file_that_is_no_scene_is_refused_and_the_clock_goes_on(hardware,
+                                                                            tmp_path):
+    """A FIFO or a device is not read (it would block the node), a malformed or NaN scene is
+    refused with the reason, and the hardware keeps running the scene it had."""
+    import os
+
+    node, probe = hardware
+    scene_id = node.scene.scene_id
+    good = node.scene.save(tmp_path / "good.yaml").read_text()
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    cases = {
+        str(fifo): "not a regular file",
+        "/dev/zero": "not a regular file",
+        str(tmp_path / "missing.yaml"): "no such file",
+    }
+    import yaml
+
+    data = yaml.safe_load(good)
+    wrong_type = {**data, "objects": 5}
+    nan_pose = {**data, "objects": [dict(data["objects"][0], pos=[math.nan, 0.0, 0.1])]}
+    four = {**data, "objects": [dict(data["objects"][0], pos=[0.5, 0.0, 0.1, 0.2])]}
+    for name, text, says in (
+            ("broken.yaml", "format: [packitin_scene/1\n", "not valid YAML"),
+            ("objects5.yaml", yaml.safe_dump(wrong_type), "objects must be a list"),
+            ("nan.yaml", yaml.safe_dump(nan_pose), "NaN"),
+            ("four.yaml", yaml.safe_dump(four), "expected 3 numbers"),
+            ("huge.yaml", "# " + "x" * 2_000_000 + "\n", "larger than")):
+        (tmp_path / name).write_text(text)
+        cases[str(tmp_path / name)] = says
+    for path, says in cases.items():
+        t0 = probe.sim_time()
+        response = probe.call(ResetScene, "/hardware/reset", ResetScene.Request(scene_file=path),
+                              timeout=20.0)
+        assert not response.success and says in response.message, (path, response.message)
+        assert "scene unchanged" in response.message and node.scene.scene_id == scene_id
+        probe.wait("/clock", lambda m, t0=t0: m.clock.sec + m.clock.nanosec * 1e-9 > t0 + 0.05)
+
+
 def test_pump_drop_off_and_a_wrong_object(hardware):
     _, probe = hardware
     wrong = probe.call(SetPump, "/pump/set", SetPump.Request(

@@ -6,6 +6,7 @@ ROS-free. Generated scenes come from packitin_sim.scene_generator; the footprint
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,8 +24,10 @@ from packitin_core.catalogue import (
     add_object,
     load_catalogue,
 )
+from packitin_core.poses import check_pose
 
 SCENE_FORMAT = "packitin_scene/1"
+MAX_SCENE_FILE_BYTES = 1_000_000  # a scene of a hundred objects is about 20 kB
 DEFAULT_TIMESTEP = 0.002
 # Friction model. With MuJoCo's defaults (pyramidal cones, impratio 1) resting objects creep
 # through their friction cones (soft friction): settled scenes drifted 2-18 mm in 2 s, and
@@ -114,7 +117,10 @@ class Scene:
         object_to_pack = ObjectSpec.from_dict(data["object_to_pack"], f"{source}: object_to_pack")
         specs = {object_to_pack.name: object_to_pack}
         placed_objects = []
-        for index, entry in enumerate(data.get("objects") or []):
+        objects = data.get("objects") or []
+        if not isinstance(objects, list):
+            raise ValueError(f"{source}: objects must be a list, got {objects!r}")
+        for index, entry in enumerate(objects):
             where = f"{source}: objects[{index}]"
             if not isinstance(entry, dict) or "pos" not in entry or "quat" not in entry:
                 raise ValueError(f"{where}: each object needs pos and quat, got {entry!r}")
@@ -123,11 +129,10 @@ class Scene:
                 {k: v for k, v in entry.items() if k not in pose_keys}, where
             )
             specs[spec.name] = spec
-            placed_objects.append(
-                PlacedObject(
-                    spec.name, _floats(entry["pos"], 3, where), _floats(entry["quat"], 4, where)
-                )
-            )
+            pos, quat = check_pose(where, _floats(entry["pos"], 3, where),
+                                   _floats(entry["quat"], 4, where), tolerance=math.inf)
+            placed_objects.append(PlacedObject(spec.name, tuple(pos.tolist()),
+                                               tuple(quat.tolist())))
         seed = data.get("seed")
         return cls(
             scene_id=str(data["scene_id"]),
@@ -150,9 +155,25 @@ class Scene:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> Scene:
+    def load(cls, path: str | Path, max_bytes: int = MAX_SCENE_FILE_BYTES) -> Scene:
+        """Read a scene file; ValueError (nothing read past max_bytes) for anything that is not
+        a regular file of at most max_bytes holding a valid scene."""
         path = Path(path)
-        return cls.from_dict(yaml.safe_load(path.read_text()), source=str(path))
+        if not path.is_file():  # a FIFO or a device would block or never end
+            raise ValueError(f"{path}: not a regular file" if path.exists()
+                             else f"{path}: no such file")
+        with path.open("rb") as stream:
+            raw = stream.read(max_bytes + 1)
+        if len(raw) > max_bytes:
+            raise ValueError(f"{path}: larger than {max_bytes} bytes, not a scene file")
+        try:
+            data = yaml.safe_load(raw.decode("utf-8"))
+        except (UnicodeDecodeError, yaml.YAMLError) as error:
+            raise ValueError(f"{path}: not valid YAML: {' '.join(str(error).split())}") from None
+        try:
+            return cls.from_dict(data, source=str(path))
+        except (TypeError, AttributeError) as error:  # a value of the wrong kind somewhere
+            raise ValueError(f"{path}: not a valid scene ({error})") from None
 
 
 class _SceneDumper(yaml.SafeDumper):
@@ -179,7 +200,8 @@ def _plain(value: Any) -> Any:
 
 
 def _floats(values: Any, length: int, where: str) -> tuple:
-    if not isinstance(values, (list, tuple)) or len(values) != length:
+    if not isinstance(values, (list, tuple)) or len(values) != length or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         raise ValueError(f"{where}: expected {length} numbers, got {values!r}")
     return tuple(float(v) for v in values)
 

@@ -485,7 +485,9 @@ class HardwareNode(Node):
                                       / self.world.model.opt.timestep))
                     self.emulator.step(steps)
                 self._publish_scene()
-        except (OSError, ValueError, KeyError, RuntimeError) as error:
+        # TypeError: a value of the wrong kind; FatalError: a scene that overflows MuJoCo.
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError,
+                mujoco.FatalError) as error:
             response.success = False
             response.message = f"reset failed, scene unchanged: {error}"
             return response

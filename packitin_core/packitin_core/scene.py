@@ -129,10 +129,9 @@ class Scene:
                 {k: v for k, v in entry.items() if k not in pose_keys}, where
             )
             specs[spec.name] = spec
-            pos, quat = check_pose(where, _floats(entry["pos"], 3, where),
-                                   _floats(entry["quat"], 4, where), tolerance=math.inf)
-            placed_objects.append(PlacedObject(spec.name, tuple(pos.tolist()),
-                                               tuple(quat.tolist())))
+            pos, quat = _floats(entry["pos"], 3, where), _floats(entry["quat"], 4, where)
+            check_pose(where, pos, quat, tolerance=math.inf)  # as the message path checks it
+            placed_objects.append(PlacedObject(spec.name, pos, quat))
         seed = data.get("seed")
         return cls(
             scene_id=str(data["scene_id"]),

@@ -173,7 +173,7 @@ def start_bridge(graph, **overrides):
     # were seen arriving 0.6 s after they were sent; the bounds themselves are unit-tested in
     # test_franka_bridge_commands.py), and a command timeout longer than the 1 s plans, so that
     # only the test that waits for it sees its stop.
-    settings = {"joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
+    settings = {"dry_run": False, "joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
                 "commands.max_plan_age": 2.0, "commands.max_future": 0.5,
                 "commands.state_timeout": 0.5, "commands.timeout": 2.0,
                 "pose_topics.bodies": list(BODIES), "safety.force_limit": 20.0,
@@ -415,6 +415,12 @@ def test_bad_input_is_dropped_and_the_node_keeps_working(setup):
     count = len(franka.trajectories)
     ours.send(plan())
     assert not is_stop(wait_trajectories(graph, franka, count + 1, "a good plan after"))
+
+
+def test_started_without_parameters_the_bridge_is_a_dry_run_with_a_force_limit(in_process_graph):
+    """A real arm moves on what it sends: the node's own defaults are the safe ones."""
+    node = in_process_graph.add(FrankaBridgeNode(context=in_process_graph.context))
+    assert node.dry_run and node.params["force_limit"] == 30.0
 
 
 def test_the_yaml_file_configures_a_dry_run_and_loops_are_refused(in_process_graph):

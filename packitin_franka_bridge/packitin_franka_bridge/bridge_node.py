@@ -88,7 +88,7 @@ class FrankaBridgeNode(Node):
         super().__init__("franka_bridge", **kwargs)
         ro = lambda *a, **k: declare(self, *a, read_only=True, **k)
         self.params = prm = dict(
-            dry_run=ro("dry_run", False, "do everything but publish commands or call the pump; "
+            dry_run=ro("dry_run", True, "do everything but publish commands or call the pump; "
                        "log what would be sent"),
             prefix=ro("joint_prefix", "panda_", "franka's joint names are <prefix>joint1..7: "
                       "panda_ or fr3_ (by robot type)"),
@@ -138,7 +138,7 @@ class FrankaBridgeNode(Node):
             upper=ro("limits.upper", panda.JOINT_UPPER.tolist(), "rad"),
             velocity=ro("limits.velocity", panda.VELOCITY_LIMITS.tolist(), "rad/s"),
             torque=ro("limits.torque", panda.TORQUE_LIMITS.tolist(), "Nm"),
-            force_limit=ro("safety.force_limit", 0.0, "N of external force that latches a "
+            force_limit=ro("safety.force_limit", 30.0, "N of external force that latches a "
                            "force stop until ~/clear_fault; 0 = off", low=0.0, high=1e4),
             backend=ro("pump.backend", "trigger", "trigger: vacuum / dropoff / stop "
                        "std_srvs/Trigger services; set_bool: one std_srvs/SetBool (true = "

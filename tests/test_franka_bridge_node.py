@@ -64,6 +64,7 @@ class FakeFranka:
         self.q = HOME.copy()
         self.tau_measured = model_gravity(self.q) + 0.5
         self.wrench = np.zeros(6)          # franka's sign: what the robot exerts
+        self.send_wrench = True            # False: the broadcaster's wrench stream stops
         self.poses: dict[str, tuple] = {}  # body -> (pos, quat) published every tick
         self.trajectories: list[JointTrajectory] = []
         self.pump_calls: list[str] = []
@@ -103,6 +104,8 @@ class FakeFranka:
         msg.header.stamp = stamp
         msg.header.frame_id = ""
         self.pub_joints.publish(msg)
+        if not self.send_wrench:
+            return
         wrench = WrenchStamped()
         wrench.header.stamp, wrench.header.frame_id = stamp, "fr3_link0"
         f, t = wrench.wrench.force, wrench.wrench.torque
@@ -287,6 +290,29 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
     count = len(franka.trajectories)
     ours.send(plan())
     assert not is_stop(wait_trajectories(graph, franka, count + 1, "a plan after clearing"))
+
+
+def test_without_a_fresh_wrench_a_running_plan_is_stopped_and_plans_are_refused(setup):
+    """The force limit is only as good as the wrench it reads: a stopped stream must not freeze
+    the last force while the arm pushes on."""
+    graph, franka, ours = setup
+    bridge = start_bridge(graph, **{"commands.timeout": 5.0})
+    ours.robot_clock = bridge._robot_now
+    ours.wait("/joint_states")
+    ours.send(plan(n=20))
+    assert not is_stop(wait_trajectories(graph, franka, 1, "the plan"))
+    franka.send_wrench = False
+    stop = wait_trajectories(graph, franka, 2, "the watchdog's stop")
+    assert is_stop(stop)
+    status = ours.wait("/robot_status", lambda m: m.mode == RobotStatus.MODE_ERROR)
+    assert "external wrench" in status.fault
+    ours.send(plan())
+    graph.wait_for(lambda: bridge.rejected.get("stale_wrench") == 1, 10.0, "the refusal")
+    franka.send_wrench = True
+    ours.wait("/robot_status", lambda m: m.mode != RobotStatus.MODE_ERROR)
+    count = len(franka.trajectories)
+    ours.send(plan())
+    assert not is_stop(wait_trajectories(graph, franka, count + 1, "a plan once it is back"))
 
 
 def test_mocap_bodies_go_invalid_when_their_poses_stop(setup):

@@ -219,6 +219,7 @@ class FrankaBridgeNode(Node):
         self._arm_received = -math.inf    # when it came (the node's clock)
         self.robot_clock = RobotClock()
         self._force = 0.0
+        self._wrench_received = -math.inf  # when the last finite wrench came (node clock)
         self.force_stop = ""              # why, while latched
         self._stop_q: np.ndarray | None = None  # held by the latest stop, until a good plan
         self._plan_received = None        # node time of the latest forwarded plan
@@ -257,7 +258,10 @@ class FrankaBridgeNode(Node):
         self.create_service(SetPump, prm["pump_service"], self._on_pump_set,
                             callback_group=self._pump_group)
         self.create_service(Trigger, "~/clear_fault", self._on_clear_fault)
-        self.create_timer(1.0 / float(prm["status_rate"]), self._on_status_timer)
+        # The watchdog (stops a plan left without inputs or successor) in a group of its own:
+        # a burst of commands or inputs must not hold it up (the executor has two threads).
+        self.create_timer(1.0 / float(prm["status_rate"]), self._on_status_timer,
+                          callback_group=MutuallyExclusiveCallbackGroup())
         if self.relay.bodies:
             self._mocap_msg = MocapFrame(bodies=[MocapBody(name=n) for n in self.relay.bodies])
             self._mocap_msg.header.frame_id = prm["world_frame"]
@@ -352,6 +356,18 @@ class FrankaBridgeNode(Node):
     def _state_age(self) -> float:
         return self._now() - self._arm_received
 
+    def _wrench_stale(self) -> str:
+        """Why the force limit cannot be watched (no fresh wrench), or ""."""
+        if float(self.params["force_limit"]) <= 0.0:
+            return ""
+        age = self._now() - self._wrench_received
+        if age <= float(self.params["state_timeout"]):
+            return ""
+        where = self.params["franka_wrench"]
+        return (f"no fresh external wrench on {where} (latest {age:.2f} s ago): the force "
+                f"limit cannot be watched" if math.isfinite(age)
+                else f"no external wrench yet on {where}: the force limit cannot be watched")
+
     # ---- robot state in --------------------------------------------------------------------
     def _on_joints(self, msg: JointState) -> None:
         try:
@@ -380,6 +396,7 @@ class FrankaBridgeNode(Node):
         if not np.all(np.isfinite(values)):
             self._drop("wrench_nan", "external wrench contains NaN or inf")
             return
+        self._wrench_received = self._now()
         if self.params["negate_wrench"]:
             values = -values
         out = self._wrench_msg
@@ -404,6 +421,10 @@ class FrankaBridgeNode(Node):
             self._reject("no_state", f"no fresh joint states on {self.params['franka_joints']}"
                          f" (latest {self._state_age():.2f} s ago)" if self._arm is not None
                          else f"no joint states yet on {self.params['franka_joints']}")
+            return
+        stale_wrench = self._wrench_stale()
+        if stale_wrench:
+            self._reject("stale_wrench", stale_wrench)
             return
         try:
             points = [dict(time=from_time(pt.time_from_start), positions=list(pt.positions),
@@ -585,9 +606,12 @@ class FrankaBridgeNode(Node):
     def _on_status_timer(self) -> None:
         now = self._now()
         stale = self._arm is None or self._state_age() > float(self.params["state_timeout"])
+        stale_wrench = self._wrench_stale()
         running = self._plan_received is not None and now < self._plan_end
-        if running and (stale or now - self._plan_received > self.params["command_timeout"]):
-            why = "no joint states" if stale else "no new plan within commands.timeout"
+        if running and (stale or stale_wrench
+                        or now - self._plan_received > self.params["command_timeout"]):
+            why = "no joint states" if stale else "no fresh external wrench" if stale_wrench \
+                else "no new plan within commands.timeout"
             self._kind_logger("command_timeout").warn(f"{why} while a plan runs: stopping",
                                                       throttle_duration_sec=2.0)
             self._send_stop()
@@ -601,6 +625,8 @@ class FrankaBridgeNode(Node):
             status.fault = (f"no joint states on {self.params['franka_joints']} for "
                             f"{self._state_age():.1f} s" if self._arm is not None else
                             f"no joint states yet on {self.params['franka_joints']}")
+        elif stale_wrench:
+            status.mode, status.fault = RobotStatus.MODE_ERROR, stale_wrench
         elif running and not self.dry_run and \
                 now - self._plan_received <= self.params["command_timeout"]:
             status.mode = RobotStatus.MODE_TRACKING

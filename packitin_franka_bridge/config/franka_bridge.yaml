@@ -31,6 +31,8 @@ franka_bridge:
       max_plan_age: 0.2            # s a plan's stamp may lag the robot's time
       max_future: 0.05             # s it may lead it
       max_start_error: 0.2         # rad between the plan now and the measured joints
+      max_hold_jump: 0.05          # rad a one-point plan (a hold) may be from the joints
+      max_plan_jump: 0.1           # rad a new plan may be from the running plan now
       position_margin: 0.0         # rad kept clear of the joint limits
       step_velocity_tolerance: 1.2 # x the velocity limits, implied by successive points
       timeout: 0.25                # s without a new plan while one runs: stop

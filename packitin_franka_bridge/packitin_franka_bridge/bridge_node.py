@@ -123,6 +123,11 @@ class FrankaBridgeNode(Node):
                             "robot's time", low=0.001, high=10.0),
             max_future=ro("commands.max_future", 0.05, "s a plan's stamp may lead the robot's "
                           "time", low=0.0, high=10.0),
+            max_hold_jump=ro("commands.max_hold_jump", CheckConfig.max_hold_jump, "rad a "
+                             "one-point plan (a hold) may be from the measured joints",
+                             low=0.0, high=6.3),
+            max_plan_jump=ro("commands.max_plan_jump", CheckConfig.max_plan_jump, "rad a new "
+                             "plan may be from the running plan now", low=0.0, high=6.3),
             max_start_error=ro("commands.max_start_error", 0.2, "rad between the plan now and "
                                "the measured joints", low=0.001, high=6.3),
             position_margin=ro("commands.position_margin", 0.0, "rad kept clear of the joint "
@@ -190,6 +195,8 @@ class FrankaBridgeNode(Node):
         self.checks = CheckConfig(
             max_plan_age=float(prm["max_plan_age"]), max_future=float(prm["max_future"]),
             max_start_error=float(prm["max_start_error"]),
+            max_hold_jump=float(prm["max_hold_jump"]),
+            max_plan_jump=float(prm["max_plan_jump"]),
             position_margin=float(prm["position_margin"]),
             step_velocity_tolerance=float(prm["step_velocity_tolerance"]),
             includes_gravity=bool(prm["includes_gravity"]))
@@ -220,6 +227,7 @@ class FrankaBridgeNode(Node):
         self.robot_clock = RobotClock()
         self._force = 0.0
         self._wrench_received = -math.inf  # when the last finite wrench came (node clock)
+        self._running_plan = None          # the last plan sent (running until _plan_end)
         self.force_stop = ""              # why, while latched
         self._stop_q: np.ndarray | None = None  # held by the latest stop, until a good plan
         self._plan_received = None        # node time of the latest forwarded plan
@@ -430,9 +438,11 @@ class FrankaBridgeNode(Node):
             points = [dict(time=from_time(pt.time_from_start), positions=list(pt.positions),
                            velocities=list(pt.velocities), efforts=list(pt.effort))
                       for pt in msg.points]
+            running = self._running_plan if self._plan_received is not None \
+                and self._now() < self._plan_end else None
             plan = check_command(list(msg.joint_names), points, from_time(msg.header.stamp),
                                  self._robot_now(), self._arm.q, self.limits, self.checks,
-                                 self.gravity)
+                                 self.gravity, running)
         except BridgeInputError as error:
             self._reject(error.reason, str(error))
             return
@@ -443,6 +453,7 @@ class FrankaBridgeNode(Node):
         self._send(plan, msg.header.stamp, "plan")
         now = self._now()
         self._plan_received = now
+        self._running_plan = plan
         self._plan_end = now + plan.end_time - self._robot_now()
 
     def _reject(self, reason: str, text: str) -> None:

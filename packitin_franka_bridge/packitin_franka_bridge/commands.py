@@ -173,6 +173,8 @@ class CheckConfig:
     max_plan_age: float = 0.2        # s a plan's stamp may lag the robot's time
     max_future: float = 0.05         # s a plan's stamp may lead it (clock mismatch beyond)
     max_start_error: float = 0.2     # rad between the plan now and the measured joints
+    max_hold_jump: float = 0.05      # rad a one-point plan (a hold) may be from the joints
+    max_plan_jump: float = 0.1       # rad between a plan now and the running plan now
     position_margin: float = 0.0     # rad kept clear of the joint limits
     step_velocity_tolerance: float = 1.2  # x the velocity limit, implied by successive points
     includes_gravity: bool = False   # the producer's efforts include gravity: remove it
@@ -181,13 +183,15 @@ class CheckConfig:
 
 def check_command(names: Sequence[str], points: list[dict], stamp: float, robot_now: float,
                   q_measured: np.ndarray, limits: Limits, config: CheckConfig,
-                  gravity: GravityModel | None) -> JointTrajectory:
+                  gravity: GravityModel | None,
+                  running: JointTrajectory | None = None) -> JointTrajectory:
     """Validate a trajectory of our graph before it goes to the robot.
 
     points: dicts of time, positions, velocities, efforts (as controller.make_trajectory);
     stamp: its header stamp (0 = start now); robot_now: the robot's clock now. Returns it in
     our joint order with the efforts to send (without gravity) and start_time = stamp, or
-    robot_now for stamp 0. Raises BridgeInputError naming the first failed check.
+    robot_now for stamp 0. running: the plan the robot follows now, if any: the new one must
+    take over where it is. Raises BridgeInputError naming the first failed check.
     """
     start = robot_now if stamp == 0 else stamp
     margin = config.position_margin
@@ -224,6 +228,15 @@ def check_command(names: Sequence[str], points: list[dict], stamp: float, robot_
     if error > config.max_start_error:
         raise BridgeInputError("start_error", f"the plan is {error:.3f} rad from the measured "
                                f"joints now (at most {config.max_start_error:g})")
+    # A one-point plan is a step to hold at once: no time to get there.
+    if len(plan.times) == 1 and error > config.max_hold_jump:
+        raise BridgeInputError("hold_jump", f"a one-point plan {error:.3f} rad from the "
+                               f"measured joints (at most {config.max_hold_jump:g})")
+    if running is not None:
+        jump = float(np.max(np.abs(q_now - running.reference(robot_now)[0])))
+        if jump > config.max_plan_jump:
+            raise BridgeInputError("plan_jump", f"the plan is {jump:.3f} rad from the running "
+                                   f"plan now (at most {config.max_plan_jump:g})")
     return JointTrajectory(plan.start_time, plan.times, plan.positions, plan.velocities,
                            efforts)
 

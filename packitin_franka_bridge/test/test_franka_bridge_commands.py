@@ -144,6 +144,26 @@ def test_a_failed_check_names_its_reason(points, kwargs, reason):
     assert error.value.reason == reason, str(error.value)
 
 
+def test_a_hold_far_from_the_joints_and_a_plan_far_from_the_running_one_are_refused():
+    """Jumps: a one-point plan is a step taken at once, and a new plan takes over where the
+    running one is now, within the commands' jump bounds."""
+    hold = lambda dq: [dict(time=0.0, positions=(HOME + dq).tolist(), velocities=[0.0] * 7,
+                            efforts=[0.0] * 7)]
+    assert len(check(hold(0.04), stamp=10.05).times) == 1  # within 0.05 rad
+    with pytest.raises(BridgeInputError) as error:
+        check(hold(0.19), stamp=10.05)  # 0.19 rad in no time: below max_start_error (0.2)
+    assert error.value.reason == "hold_jump"
+    running = check()
+    moved = plan_points(q0=HOME + np.r_[0.0, 0.15, 0, 0, 0, 0, 0])
+    with pytest.raises(BridgeInputError) as error:
+        check_command(list(OUR_JOINTS), moved, 10.0, 10.05, HOME + np.r_[0, 0.1, 0, 0, 0, 0, 0],
+                      LIMITS, DEFAULT_CHECKS, None, running)
+    assert error.value.reason == "plan_jump" and "running plan" in str(error.value)
+    follow = plan_points(q0=HOME + np.r_[0.0, 0.05, 0, 0, 0, 0, 0])
+    assert check_command(list(OUR_JOINTS), follow, 10.0, 10.05, HOME, LIMITS, DEFAULT_CHECKS,
+                         None, running).start_time == 10.0
+
+
 def test_torque_limits_apply_after_gravity_removal():
     gravity = GravityModel()
     g = gravity.torques(HOME)

@@ -158,15 +158,15 @@ class Graph:
         self.pub_trajectory.publish(msg)
 
 
-def plan(n=5, dt=0.25):
+def plan(n=5, dt=0.25, velocity=0.2):
     """A slow motion of joint 1 from HOME with feed-forward FF (+ gravity, as a producer whose
     torques include it). A second long at least: a plan that has ended on arrival is stale."""
     points = []
     for i in range(n):
         q = HOME.copy()
-        q[0] += 0.2 * i * dt
+        q[0] += velocity * i * dt
         qd = np.zeros(7)
-        qd[0] = 0.2
+        qd[0] = velocity
         points.append((i * dt, q, qd, FF + model_gravity(q)))
     return points
 
@@ -268,8 +268,8 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
 
     # A good plan goes through again; left without a successor it is stopped after the
     # command timeout, before it ends.
-    ours.send(plan(n=20))
-    assert not is_stop(wait_trajectories(graph, franka, 6, "the next plan"))
+    ours.send(plan(n=20, velocity=0.05))  # 5 s, within the workspace
+    assert not is_stop(wait_trajectories(graph, franka, 6, "the next plan")), bridge.rejected
     stop = wait_trajectories(graph, franka, 7, "the command-timeout stop")
     assert is_stop(stop, q=HOME)
 
@@ -299,7 +299,7 @@ def test_without_a_fresh_wrench_a_running_plan_is_stopped_and_plans_are_refused(
     bridge = start_bridge(graph, **{"commands.timeout": 5.0})
     ours.robot_clock = bridge._robot_now
     ours.wait("/joint_states")
-    ours.send(plan(n=20))
+    ours.send(plan(n=20, velocity=0.05))
     assert not is_stop(wait_trajectories(graph, franka, 1, "the plan"))
     franka.send_wrench = False
     stop = wait_trajectories(graph, franka, 2, "the watchdog's stop")

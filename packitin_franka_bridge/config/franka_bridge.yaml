@@ -42,6 +42,9 @@ franka_bridge:
       upper: [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]
       velocity: [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]
       torque: [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
+    workspace:                     # m, base frame: the box the tool tip stays in (the
+      low: [0.25, -0.40, 0.08]     # container and the way to it); a plan leaving it is
+      high: [0.85, 0.40, 0.80]     # refused
     safety:
       force_limit: 30.0            # N of external force: force stop until ~/clear_fault
     pump:

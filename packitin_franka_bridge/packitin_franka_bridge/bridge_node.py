@@ -123,6 +123,10 @@ class FrankaBridgeNode(Node):
                             "robot's time", low=0.001, high=10.0),
             max_future=ro("commands.max_future", 0.05, "s a plan's stamp may lead the robot's "
                           "time", low=0.0, high=10.0),
+            workspace_low=ro("workspace.low", list(CheckConfig.workspace_low), "m, base frame: "
+                             "the lowest x, y, z of the box the tool tip stays in"),
+            workspace_high=ro("workspace.high", list(CheckConfig.workspace_high), "m: its "
+                              "highest x, y, z (a plan leaving it is refused)"),
             max_hold_jump=ro("commands.max_hold_jump", CheckConfig.max_hold_jump, "rad a "
                              "one-point plan (a hold) may be from the measured joints",
                              low=0.0, high=6.3),
@@ -192,11 +196,19 @@ class FrankaBridgeNode(Node):
         self.names = JointNameMap(prm["prefix"])
         self.limits = Limits(*(np.asarray(prm[k], float) for k in
                                ("lower", "upper", "velocity", "torque")))
+        workspace = (tuple(float(v) for v in prm["workspace_low"]),
+                     tuple(float(v) for v in prm["workspace_high"]))
+        if len(workspace[0]) != 3 or len(workspace[1]) != 3 or not all(
+                math.isfinite(a) and math.isfinite(b) and a < b
+                for a, b in zip(*workspace, strict=True)):
+            raise ValueError(f"workspace.low and workspace.high must be 3 finite numbers each, "
+                             f"low < high: got {workspace}")
         self.checks = CheckConfig(
             max_plan_age=float(prm["max_plan_age"]), max_future=float(prm["max_future"]),
             max_start_error=float(prm["max_start_error"]),
             max_hold_jump=float(prm["max_hold_jump"]),
             max_plan_jump=float(prm["max_plan_jump"]),
+            workspace_low=workspace[0], workspace_high=workspace[1],
             position_margin=float(prm["position_margin"]),
             step_velocity_tolerance=float(prm["step_velocity_tolerance"]),
             includes_gravity=bool(prm["includes_gravity"]))

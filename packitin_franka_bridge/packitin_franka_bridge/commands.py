@@ -147,6 +147,16 @@ class GravityModel:
         mujoco.mj_rne(self.model, d, 0, self._out)  # no acceleration, no velocity: gravity
         return self._out[self._dadr].copy()
 
+    def tip_positions(self, qs) -> np.ndarray:
+        """The pump tip's positions (n, 3), base frame, at joint positions qs (n, 7)."""
+        d, site = self.data, self.model.site(panda.TIP_SITE).id
+        out = np.empty((len(qs), 3))
+        for i, q in enumerate(qs):
+            d.qpos[self._qadr] = np.asarray(q, dtype=float)
+            mujoco.mj_kinematics(self.model, d)
+            out[i] = d.site_xpos[site]
+        return out
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -179,6 +189,10 @@ class CheckConfig:
     step_velocity_tolerance: float = 1.2  # x the velocity limit, implied by successive points
     includes_gravity: bool = False   # the producer's efforts include gravity: remove it
     max_points: int = 10000
+    # The box (base frame, m) the tool tip stays in: the container and the way to it (the
+    # catalogue's container at x 0.55 with its floor at z 0.01); None = no workspace check.
+    workspace_low: tuple[float, float, float] | None = (0.25, -0.40, 0.08)
+    workspace_high: tuple[float, float, float] | None = (0.85, 0.40, 0.80)
 
 
 def check_command(names: Sequence[str], points: list[dict], stamp: float, robot_now: float,
@@ -232,6 +246,16 @@ def check_command(names: Sequence[str], points: list[dict], stamp: float, robot_
     if len(plan.times) == 1 and error > config.max_hold_jump:
         raise BridgeInputError("hold_jump", f"a one-point plan {error:.3f} rad from the "
                                f"measured joints (at most {config.max_hold_jump:g})")
+    if config.workspace_low is not None and config.workspace_high is not None:
+        if gravity is None:
+            raise ValueError("the workspace check needs the Panda model (GravityModel)")
+        tips = gravity.tip_positions(plan.positions)
+        low, high = np.asarray(config.workspace_low), np.asarray(config.workspace_high)
+        outside = np.flatnonzero(np.any((tips < low) | (tips > high), axis=1))
+        if len(outside):
+            tip = np.round(tips[outside[0]], 3).tolist()
+            raise BridgeInputError("workspace", f"point {outside[0]} puts the tool tip at {tip}, "
+                                   f"outside the workspace {list(low)} .. {list(high)}")
     if running is not None:
         jump = float(np.max(np.abs(q_now - running.reference(robot_now)[0])))
         if jump > config.max_plan_jump:

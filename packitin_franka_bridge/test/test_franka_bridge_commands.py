@@ -26,6 +26,7 @@ from packitin_franka_bridge.commands import (
 HOME = panda.HOME_QPOS
 LIMITS = Limits()
 DEFAULT_CHECKS = CheckConfig()
+PANDA = GravityModel()  # the kinematics the workspace check needs
 
 
 def plan_points(q0=HOME, n=5, dt=0.05, velocity=0.1, effort=1.0):
@@ -42,7 +43,7 @@ def plan_points(q0=HOME, n=5, dt=0.05, velocity=0.1, effort=1.0):
 
 
 def check(points=None, names=OUR_JOINTS, stamp=10.0, now=10.05, q=HOME, config=DEFAULT_CHECKS,
-          gravity=None):
+          gravity=PANDA):
     return check_command(list(names), plan_points() if points is None else points, stamp, now,
                          np.asarray(q), LIMITS, config, gravity)
 
@@ -157,11 +158,30 @@ def test_a_hold_far_from_the_joints_and_a_plan_far_from_the_running_one_are_refu
     moved = plan_points(q0=HOME + np.r_[0.0, 0.15, 0, 0, 0, 0, 0])
     with pytest.raises(BridgeInputError) as error:
         check_command(list(OUR_JOINTS), moved, 10.0, 10.05, HOME + np.r_[0, 0.1, 0, 0, 0, 0, 0],
-                      LIMITS, DEFAULT_CHECKS, None, running)
+                      LIMITS, DEFAULT_CHECKS, PANDA, running)
     assert error.value.reason == "plan_jump" and "running plan" in str(error.value)
     follow = plan_points(q0=HOME + np.r_[0.0, 0.05, 0, 0, 0, 0, 0])
     assert check_command(list(OUR_JOINTS), follow, 10.0, 10.05, HOME, LIMITS, DEFAULT_CHECKS,
-                         None, running).start_time == 10.0
+                         PANDA, running).start_time == 10.0
+
+
+@pytest.mark.parametrize("dq, where", [
+    ([0.0, 0.9, 0, 0, 0, 0, 0], "below"),     # the tip down to z 0.014: into the table
+    ([0.0, 0.0, 0, 0.8, 0, 0, 0], "above"),   # up to z 0.86
+    ([1.2, 0.0, 0, 0, 0, 0, 0], "beside"),    # swung to y 0.47
+])
+def test_a_plan_that_takes_the_tool_out_of_the_workspace_is_refused(dq, where):
+    """The tip stays in the box of the container and the way to it (workspace.*)."""
+    points = plan_points()
+    points[-1]["positions"] = (HOME + np.array(dq)).tolist()
+    slow = CheckConfig(step_velocity_tolerance=100.0)  # only the workspace to fail on
+    with pytest.raises(BridgeInputError) as error:
+        check(points, config=slow)
+    assert error.value.reason == "workspace" and "point 4" in str(error.value), where
+    assert len(check(plan_points(), config=slow).times) == 5  # HOME's tip (0.5, 0, 0.45) is in
+    unchecked = CheckConfig(step_velocity_tolerance=100.0, workspace_low=None,
+                            workspace_high=None)
+    assert len(check(points, config=unchecked, gravity=None).times) == 5
 
 
 def test_torque_limits_apply_after_gravity_removal():

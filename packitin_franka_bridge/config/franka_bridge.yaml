@@ -32,6 +32,7 @@ franka_bridge:
       max_future: 0.05             # s it may lead it
       max_start_error: 0.2         # rad between the plan now and the measured joints
       max_hold_jump: 0.05          # rad a one-point plan (a hold) may be from the joints
+      stop_deceleration: 5.0       # rad/s^2: a stop slows the joints to rest, then holds
       max_plan_jump: 0.1           # rad a new plan may be from the running plan now
       position_margin: 0.0         # rad kept clear of the joint limits
       step_velocity_tolerance: 1.2 # x the velocity limits, implied by successive points

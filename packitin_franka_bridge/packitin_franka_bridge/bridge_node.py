@@ -127,6 +127,9 @@ class FrankaBridgeNode(Node):
                              "the lowest x, y, z of the box the tool tip stays in"),
             workspace_high=ro("workspace.high", list(CheckConfig.workspace_high), "m: its "
                               "highest x, y, z (a plan leaving it is refused)"),
+            stop_deceleration=ro("commands.stop_deceleration", 5.0, "rad/s^2 a stop slows the "
+                                 "fastest joint at (the others in step) before holding",
+                                 low=0.01, high=100.0),
             max_hold_jump=ro("commands.max_hold_jump", CheckConfig.max_hold_jump, "rad a "
                              "one-point plan (a hold) may be from the measured joints",
                              low=0.0, high=6.3),
@@ -476,17 +479,21 @@ class FrankaBridgeNode(Node):
         self._send_stop()
 
     def _send_stop(self) -> None:
-        """Hold where the robot is (or where the previous stop held it)."""
+        """Slow the robot to rest from where it is and how it moves, at
+        commands.stop_deceleration, then hold (or hold where the previous stop came to rest)."""
         self._plan_received, self._plan_end = None, -math.inf
-        q = self._stop_q if self._stop_q is not None else (
-            self._arm.q if self._arm is not None else None)
-        if q is None:
+        if self._stop_q is not None:
+            stop = stop_command(self._stop_q, self.limits)
+        elif self._arm is not None:
+            stop = stop_command(self._arm.q, self.limits, self._arm.qd,
+                                float(self.params["stop_deceleration"]))
+        else:
             self._kind_logger("no_stop").warn("cannot stop: no joint state yet (the "
                                               "controller holds on its own)",
                                               throttle_duration_sec=2.0)
             return
-        self._stop_q = q
-        self._send(stop_command(q, self.limits), None, "stop")
+        self._stop_q = stop.positions[-1]
+        self._send(stop, None, "stop")
 
     def _send(self, plan, stamp, kind: str) -> None:
         msg = JointTrajectory(joint_names=list(self.names.franka))

@@ -275,10 +275,21 @@ def _reason_of(message: str) -> str:
     return "trajectory"
 
 
-def stop_command(q: np.ndarray, limits: Limits) -> JointTrajectory:
-    """The stop: hold q (inside the limits) now, with zero velocity and no feed-forward."""
-    q = np.clip(np.asarray(q, dtype=float), limits.lower, limits.upper).reshape(1, 7)
-    return JointTrajectory(0.0, np.zeros(1), q, np.zeros((1, 7)), np.zeros((1, 7)))
+def stop_command(q: np.ndarray, limits: Limits, qd: np.ndarray | None = None,
+                 deceleration: float = math.inf, points: int = 10) -> JointTrajectory:
+    """The stop: from q moving at qd, every joint slowed at the same time to rest at
+    `deceleration` (rad/s^2, the fastest joint's), then held; no feed-forward. Without qd (or
+    an infinite deceleration) it holds q now. Positions stay inside the limits."""
+    q = np.asarray(q, dtype=float)
+    qd = np.zeros(7) if qd is None else np.asarray(qd, dtype=float)
+    duration = float(np.max(np.abs(qd))) / deceleration if math.isfinite(deceleration) else 0.0
+    if duration <= 1e-4:
+        q = np.clip(q, limits.lower, limits.upper).reshape(1, 7)
+        return JointTrajectory(0.0, np.zeros(1), q, np.zeros((1, 7)), np.zeros((1, 7)))
+    t = np.linspace(0.0, duration, points)[:, None]
+    positions = np.clip(q + qd * t - 0.5 * (qd / duration) * t**2, limits.lower, limits.upper)
+    velocities = qd * (1.0 - t / duration)
+    return JointTrajectory(0.0, t[:, 0].copy(), positions, velocities, np.zeros((points, 7)))
 
 
 def describe(plan: JointTrajectory) -> str:

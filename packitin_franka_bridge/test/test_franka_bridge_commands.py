@@ -205,6 +205,18 @@ def test_position_margin_keeps_plans_off_the_limits():
         check(points, q=q, config=CheckConfig(position_margin=0.02))
 
 
+def test_a_stop_of_a_moving_arm_slows_every_joint_to_rest_then_holds():
+    qd = np.array([1.0, -0.5, 0.0, 0.2, 0.0, 0.0, 2.0])
+    stop = stop_command(HOME, LIMITS, qd, deceleration=5.0)
+    assert stop.times[-1] == pytest.approx(0.4)  # the fastest joint, 2 rad/s at 5 rad/s^2
+    np.testing.assert_allclose(stop.velocities[0], qd)
+    np.testing.assert_allclose(stop.velocities[-1], 0.0, atol=1e-12)
+    np.testing.assert_allclose(stop.positions[-1], HOME + 0.5 * qd * 0.4)  # braking distance
+    assert np.all(np.abs(np.diff(stop.velocities, axis=0)) <= 5.0 * np.diff(stop.times)[:, None]
+                  + 1e-9)
+    assert len(stop_command(HOME, LIMITS, np.zeros(7), 5.0).times) == 1  # at rest: hold
+
+
 def test_stop_holds_inside_the_limits_now():
     q = HOME.copy()
     q[3] = 0.5  # beyond joint 4's upper limit (-0.0698): held at the limit

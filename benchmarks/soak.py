@@ -168,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import SingleThreadedExecutor
 
     rclpy.init()
+    from packitin_core.ros_util import quiet_interrupts
+
+    quiet_interrupts()  # Ctrl-C under load: no traceback from a finaliser
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -124,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.append(True))
     started = time.monotonic()
     rclpy.init()
+    from packitin_core.ros_util import quiet_interrupts
+
+    quiet_interrupts()  # Ctrl-C under load: no traceback from a finaliser
     runner = None
     custom = {"run_id": f"demo_{args.seed}_{int(time.time())}", "scene": f"seed {args.seed}",
               "seed": str(args.seed), "method": args.method, "profile": args.profile}

@@ -190,6 +190,9 @@ def main() -> int:
     import rclpy
 
     rclpy.init()
+    from packitin_core.ros_util import quiet_interrupts
+
+    quiet_interrupts()  # Ctrl-C under load: no traceback from a finaliser
     node = rclpy.create_node("graph_bringup")
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(True))

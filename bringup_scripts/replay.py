@@ -210,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
 
     make_typestore()  # fail early if the project's types cannot be loaded
     rclpy.init()
+    from packitin_core.ros_util import quiet_interrupts
+
+    quiet_interrupts()  # Ctrl-C under load: no traceback from a finaliser
     node = rclpy.create_node("packitin_replay")
     player = Player(node, args.bag, rate=args.rate, clock=args.clock)
     executor = SingleThreadedExecutor()

@@ -140,3 +140,32 @@ def test_ctrl_c_under_a_flood_of_messages_ends_a_node_cleanly():
     finally:
         flood.kill()
         flood.wait()
+
+
+def test_an_interrupt_in_a_finaliser_is_not_printed_as_a_traceback():
+    """Ctrl-C can land in rclpy's Future.__del__; run_node (and the scripts) keep quiet there,
+    and other ignored exceptions still show."""
+    import subprocess
+    import sys
+
+    script = """
+import sys
+from packitin_core.ros_util import quiet_interrupts
+class Interrupted:
+    def __del__(self):
+        raise {error}
+if sys.argv[1] == "quiet":
+    quiet_interrupts()
+Interrupted()
+print("done", flush=True)
+"""
+    def run(error, mode):
+        return subprocess.run([sys.executable, "-c", script.format(error=error), mode],
+                              capture_output=True, text=True, timeout=60)
+
+    loud = run("KeyboardInterrupt", "loud")
+    assert "Exception ignored" in loud.stderr and "KeyboardInterrupt" in loud.stderr
+    quiet = run("KeyboardInterrupt", "quiet")
+    assert quiet.stdout.strip() == "done" and quiet.stderr == ""
+    other = run("ValueError('a real fault')", "quiet")
+    assert "a real fault" in other.stderr

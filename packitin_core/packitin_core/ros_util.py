@@ -173,6 +173,24 @@ def spin_until_shutdown(executor) -> None:
             time.sleep(0.01)
 
 
+def quiet_interrupts() -> None:
+    """Ctrl-C's KeyboardInterrupt can land in a finaliser (rclpy's Future.__del__ under a flood
+    of messages), where Python prints it as an ignored exception with a traceback: the
+    interrupt is the shutdown the user asked for, so say nothing of it there."""
+    import sys
+
+    previous = sys.unraisablehook
+    if getattr(previous, "quiet_interrupts", False):
+        return
+
+    def hook(unraisable) -> None:
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            previous(unraisable)
+
+    hook.quiet_interrupts = True
+    sys.unraisablehook = hook
+
+
 def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> None:
     """The main() of every PackItIn node: init, spin until Ctrl-C or shutdown, clean up.
 
@@ -188,6 +206,7 @@ def run_node(make_node, label: str, executor_threads: int = 1, args=None) -> Non
     )
 
     rclpy.init(args=args)
+    quiet_interrupts()
     node = None
     try:
         node = make_node()

@@ -59,6 +59,10 @@ class MPCOptions:
     # model without the objects predicts no resistance, so its plan alone pushes with only the
     # tracking error's stiffness. 0 = off.
     path_feedforward: float = 0.0
+    # Latency: plan from the state predicted this far (s) after the measured one (the running
+    # plan's controls meanwhile), for the moment the plan takes effect, and start it then. 0 =
+    # plan from the measured state (lockstep, where the hardware waits).
+    predict_delay: float = 0.0
 
 
 @dataclass
@@ -127,6 +131,7 @@ class PackingMPC:
         self.blocked = False
         self._blind_active = False  # whether the last cycle planned without the objects
         self._jac_data: mujoco.MjData | None = None  # for the path's pushes
+        self._predicted_steps = 0  # steps ahead of its state the last plan started
 
     def _world(self, include_objects: bool) -> World:
         o = self.options
@@ -174,6 +179,7 @@ class PackingMPC:
                                 yaw_axis, self.options.timestep, retries, path)
         self.optimizer.reset_controls()
         self._steps_clock.reset()
+        self._predicted_steps = 0
         self.blocked = bool(blocked) and self.options.held_mode == "rigid"
         self._blind_active = False
 
@@ -272,7 +278,14 @@ class PackingMPC:
         if blind != self._blind_active:  # the other model takes over the controls planned
             optimizer.U[:] = (self._blind[1] if self._blind_active else self.optimizer).U
             self._blind_active = blind
-        optimizer.shift(elapsed)
+        # The warm start began at the last plan's (predicted) start, not at its measured state.
+        optimizer.shift(elapsed - self._predicted_steps)
+        ahead = int(round(self.options.predict_delay / dt)) if self.options.predict_delay > 0 \
+            else 0
+        if ahead:
+            x0 = optimizer.predict(x0, ahead)
+            optimizer.shift(ahead)
+        self._predicted_steps = ahead
         stats = None
         for _ in range(max(1, self.options.iterations_per_cycle)):
             stats = optimizer.iterate(x0, target)
@@ -281,7 +294,7 @@ class PackingMPC:
         if stage == INSERT and self.task.path is not None and self.options.path_feedforward:
             efforts += self.options.path_feedforward * self._path_push(q)
         times = np.arange(self.options.horizon + 1) * dt
-        return Plan(measured.time, times, q, qd, efforts, stage, stats, held)
+        return Plan(measured.time + ahead * dt, times, q, qd, efforts, stage, stats, held)
 
 
 def plan_points(plan: Plan) -> list[dict]:

@@ -191,6 +191,21 @@ class ILQR:
         self.U[:-steps] = self.U[steps:]
         self.U[-steps:] = 0.0
 
+    def predict(self, x0: np.ndarray, steps: int) -> np.ndarray:
+        """The state `steps` model steps after x0 under the first `steps` warm-start controls
+        (where the plan now running takes the robot meanwhile)."""
+        steps = min(int(steps), self.T)
+        if steps <= 0:
+            return x0
+        d = self._rollout_datas[0]
+        states = np.empty((1, steps, x0.shape[0]))
+        sensors = np.empty((1, steps, self.model.nsensordata))
+        self._rollouts[0].rollout([self.model], [d], x0[None, :], self.U[None, :steps],
+                                  skip_checks=True, nstep=steps, state=states,
+                                  sensordata=sensors,
+                                  initial_warmstart=np.zeros((1, self.model.nv)))
+        return states[0, -1].copy()
+
     def full_state(self, data: mujoco.MjData) -> np.ndarray:
         state = np.zeros(self.nstate)
         mujoco.mj_getState(self.model, data, state, FULL_STATE)

@@ -349,6 +349,11 @@ class MpcNode(Node):
             path_lag=p("thresholds.path_lag", th.path_lag, "m: a goal's insertion path waits "
                        "while the held object is further than this from it", low=1e-4,
                        high=1.0),
+            predict_delay=p("predict_delay", options.predict_delay, "s: plan from the state "
+                            "predicted this far after the measured one (the running plan "
+                            "meanwhile) and stamp the plan then, for the time a plan takes to "
+                            "reach the robot in real time; 0 = from the measured state",
+                            low=0.0, high=0.5),
             path_feedforward=p("path_feedforward", options.path_feedforward, "an INSERT "
                                "that follows an insertion path adds this times the search's "
                                "push along it to the plan's efforts (0 = off)", low=0.0,
@@ -389,6 +394,7 @@ class MpcNode(Node):
             iterations_per_cycle=int(prm["iterations_per_cycle"]),
             path_blind=bool(prm["path_blind"]),
             path_feedforward=float(prm["path_feedforward"]),
+            predict_delay=float(prm["predict_delay"]),
             thresholds=StageThresholds(
                 float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
                 float(prm["base_tolerance"]), float(prm["fine_tune_tolerance"]),

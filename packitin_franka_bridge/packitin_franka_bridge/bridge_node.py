@@ -117,11 +117,14 @@ class FrankaBridgeNode(Node):
                                       "emulator's efforts exclude gravity"),
             negate_wrench=ro("wrench.negate", True, "franka's estimate is the wrench the "
                              "robot exerts; ours is the one acting on the tool"),
-            includes_gravity=ro("commands.effort_includes_gravity", False, "our trajectories' "
+            includes_gravity=ro("commands.effort_includes_gravity", CheckConfig.includes_gravity,
+                                "our trajectories' "
                                 "efforts include gravity: remove it (the Panda model's)"),
-            max_plan_age=ro("commands.max_plan_age", 0.2, "s a plan's stamp may lag the "
+            max_plan_age=ro("commands.max_plan_age", CheckConfig.max_plan_age,
+                            "s a plan's stamp may lag the "
                             "robot's time", low=0.001, high=10.0),
-            max_future=ro("commands.max_future", 0.05, "s a plan's stamp may lead the robot's "
+            max_future=ro("commands.max_future", CheckConfig.max_future,
+                          "s a plan's stamp may lead the robot's "
                           "time", low=0.0, high=10.0),
             workspace_low=ro("workspace.low", list(CheckConfig.workspace_low), "m, base frame: "
                              "the lowest x, y, z of the box the tool tip stays in"),
@@ -135,11 +138,15 @@ class FrankaBridgeNode(Node):
                              low=0.0, high=6.3),
             max_plan_jump=ro("commands.max_plan_jump", CheckConfig.max_plan_jump, "rad a new "
                              "plan may be from the running plan now", low=0.0, high=6.3),
-            max_start_error=ro("commands.max_start_error", 0.2, "rad between the plan now and "
+            max_start_error=ro("commands.max_start_error", CheckConfig.max_start_error,
+                               "rad between the plan now and "
                                "the measured joints", low=0.001, high=6.3),
-            position_margin=ro("commands.position_margin", 0.0, "rad kept clear of the joint "
+            position_margin=ro("commands.position_margin", CheckConfig.position_margin,
+                               "rad kept clear of the joint "
                                "limits", low=0.0, high=0.5),
-            step_velocity_tolerance=ro("commands.step_velocity_tolerance", 1.2, "x the velocity "
+            step_velocity_tolerance=ro("commands.step_velocity_tolerance",
+                                       CheckConfig.step_velocity_tolerance,
+                                       "x the velocity "
                                        "limit that successive points may imply", low=1.0,
                                        high=10.0),
             command_timeout=ro("commands.timeout", 0.25, "s without a new plan while one runs "

@@ -63,6 +63,9 @@ class MPCOptions:
     # plan's controls meanwhile), for the moment the plan takes effect, and start it then. 0 =
     # plan from the measured state (lockstep, where the hardware waits).
     predict_delay: float = 0.0
+    # ... with the arm taken from the running plan's states while the measured joints are within
+    # this (rad) of them.
+    reference_tolerance: float = 0.05
 
 
 @dataclass
@@ -275,7 +278,8 @@ class PackingMPC:
             world, optimizer, data = self._blind
             x0 = self._full_state(measured, world, optimizer, data)
             target = dataclasses.replace(target, repulsed=())
-        if blind != self._blind_active:  # the other model takes over the controls planned
+        switched = blind != self._blind_active
+        if switched:  # the other model takes over the controls planned
             optimizer.U[:] = (self._blind[1] if self._blind_active else self.optimizer).U
             self._blind_active = blind
         # The warm start began at the last plan's (predicted) start, not at its measured state.
@@ -283,7 +287,23 @@ class PackingMPC:
         ahead = int(round(self.options.predict_delay / dt)) if self.options.predict_delay > 0 \
             else 0
         if ahead:
+            # The arm from the running plan's own states (the hardware's PD holds it to them),
+            # while it tracks them; the objects (and an arm off its plan) from the measured state
+            # under the running plan's controls.
+            now = elapsed - self._predicted_steps
+            reference = None
+            if not switched and self._predicted_steps and 0 <= now and now + ahead <= \
+                    self.options.horizon:
+                arm_q = optimizer.X[now, optimizer._qpos][optimizer.world.arm_qpos]
+                if np.max(np.abs(arm_q - measured.q)) < self.options.reference_tolerance:
+                    reference = optimizer.X[now + ahead].copy()
             x0 = optimizer.predict(x0, ahead)
+            if reference is not None:
+                w = optimizer.world
+                qpos, qvel = np.arange(x0.size)[optimizer._qpos], np.arange(x0.size)[
+                    optimizer._qvel]
+                x0[qpos[w.arm_qpos]] = reference[qpos[w.arm_qpos]]
+                x0[qvel[w.arm_dof]] = reference[qvel[w.arm_dof]]
             optimizer.shift(ahead)
         self._predicted_steps = ahead
         stats = None

@@ -282,29 +282,29 @@ class PackingMPC:
         if switched:  # the other model takes over the controls planned
             optimizer.U[:] = (self._blind[1] if self._blind_active else self.optimizer).U
             self._blind_active = blind
-        # The warm start began at the last plan's (predicted) start, not at its measured state.
-        optimizer.shift(elapsed - self._predicted_steps)
         ahead = int(round(self.options.predict_delay / dt)) if self.options.predict_delay > 0 \
             else 0
+        # The warm start began at the last plan's (predicted) start: `now` steps before this
+        # state (negative when the cycle was shorter than the delay).
+        now = elapsed - self._predicted_steps
+        optimizer.shift(now)
         if ahead:
             # The arm from the running plan's own states (the hardware's PD holds it to them),
-            # while it tracks them; the objects (and an arm off its plan) from the measured state
-            # under the running plan's controls.
-            now = elapsed - self._predicted_steps
+            # while it tracks them; the objects (and an arm off its plan) from the measured
+            # state under the running plan's controls.
             reference = None
-            if not switched and self._predicted_steps and 0 <= now and now + ahead <= \
-                    self.options.horizon:
-                arm_q = optimizer.X[now, optimizer._qpos][optimizer.world.arm_qpos]
-                if np.max(np.abs(arm_q - measured.q)) < self.options.reference_tolerance:
+            if not switched and self._predicted_steps and 0 <= now + ahead <= self.options.horizon:
+                arm = np.arange(x0.size)[optimizer._qpos][optimizer.world.arm_qpos]
+                tracked = optimizer.X[max(now, 0), arm]
+                if np.max(np.abs(tracked - measured.q)) < self.options.reference_tolerance:
                     reference = optimizer.X[now + ahead].copy()
             x0 = optimizer.predict(x0, ahead)
             if reference is not None:
                 w = optimizer.world
-                qpos, qvel = np.arange(x0.size)[optimizer._qpos], np.arange(x0.size)[
-                    optimizer._qvel]
-                x0[qpos[w.arm_qpos]] = reference[qpos[w.arm_qpos]]
-                x0[qvel[w.arm_dof]] = reference[qvel[w.arm_dof]]
-            optimizer.shift(ahead)
+                qpos = np.arange(x0.size)[optimizer._qpos][w.arm_qpos]
+                qvel = np.arange(x0.size)[optimizer._qvel][w.arm_dof]
+                x0[qpos], x0[qvel] = reference[qpos], reference[qvel]
+            optimizer.shift(ahead + min(now, 0))
         self._predicted_steps = ahead
         stats = None
         for _ in range(max(1, self.options.iterations_per_cycle)):

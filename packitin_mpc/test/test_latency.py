@@ -46,3 +46,23 @@ def test_without_a_delay_the_plan_starts_at_its_state():
     assert plan.start_time == 2.0
     np.testing.assert_allclose(plan.positions[0], measured(mpc, 2.0).q, atol=1e-9)
     mpc.close()
+
+
+def test_while_the_arm_tracks_its_plan_the_next_starts_from_the_running_plans_state():
+    mpc = PackingMPC(SCENE, MPCOptions(threads=1, predict_delay=0.12))
+    mpc.set_goal(PACK, [])
+    w, opt = mpc.world, mpc.optimizer
+    arm = np.arange(opt.X.shape[1])[opt._qpos][w.arm_qpos]
+    plan = mpc.plan(measured(mpc, 1.0))
+    for t in (1.12, 1.24):  # cycles as long as the delay: each plan acts from its start
+        q_now = opt.X[0, opt._qpos][w.arm_qpos].copy()  # the running plan's start: the arm now
+        expected = opt.X[20, arm].copy()                 # where it is the delay later
+        plan = mpc.plan(measured(mpc, t, q=q_now))
+        assert plan.start_time == pytest.approx(t + 0.12)
+        np.testing.assert_allclose(plan.positions[0], expected, atol=1e-9)
+    # Off its plan by more than reference_tolerance: predicted from the measured joints.
+    off = opt.X[0, opt._qpos][w.arm_qpos] + 0.2
+    reference = opt.X[20, arm].copy()
+    plan = mpc.plan(measured(mpc, 1.36, q=off))
+    assert np.abs(plan.positions[0] - reference).max() > 0.1
+    mpc.close()

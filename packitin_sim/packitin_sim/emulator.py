@@ -117,8 +117,9 @@ class Emulator:
                                panda.TORQUE_LIMITS)
 
     def command(self, trajectory: JointTrajectory) -> None:
-        """Track this trajectory from now on, or with a command_delay from its start + the
-        delay on if that is still to come (ignored after a safety stop, until reset)."""
+        """Track this trajectory from its start (+ command_delay) on, or from now if that has
+        passed; until then the current one goes on (ignored after a safety stop, until
+        reset)."""
         self._pending.append(trajectory)
         self._take_due_commands()
 
@@ -127,7 +128,7 @@ class Emulator:
         now = self.time + 1e-9
         due, waiting = [], []
         for trajectory in self._pending:
-            (due if delay <= 0 or trajectory.start_time + delay <= now else waiting).append(
+            (due if trajectory.start_time + max(delay, 0.0) <= now else waiting).append(
                 trajectory)
         if not due:
             return

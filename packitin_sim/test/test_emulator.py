@@ -124,11 +124,22 @@ def test_with_a_command_delay_a_trajectory_acts_that_long_after_its_start(world)
     assert emulator.trajectory.positions[0][0] == first[0]
 
 
-def test_without_a_command_delay_a_trajectory_acts_on_arrival(world):
+def test_without_a_command_delay_a_trajectory_acts_from_its_start_or_on_arrival(world):
+    """One stamped in the past acts at once; one that starts later (a plan made for the moment
+    it takes effect) waits for its start while the current one goes on."""
     emulator = Emulator(world)
     target = panda.HOME_QPOS + np.array([0.2, 0, 0, 0, 0, 0, 0])
-    emulator.command(emulator.validate(NAMES, [dict(time=0.0, positions=target.tolist())], 5.0))
-    assert emulator.trajectory is not None  # even one that starts later
+    past = emulator.validate(NAMES, [dict(time=0.0, positions=target.tolist())], 0.0)
+    emulator.command(past)
+    assert emulator.trajectory is past
+    later = emulator.validate(NAMES, [dict(time=0.0, positions=(target + 0.1).tolist())],
+                              emulator.time + 0.05)
+    emulator.command(later)
+    assert emulator.trajectory is past
+    emulator.step(49)
+    assert emulator.trajectory is past
+    emulator.step(2)
+    assert emulator.trajectory is later
 
 
 @pytest.mark.parametrize("pull, holds", [(20.0, True), (30.0, True), (50.0, False)])

@@ -396,7 +396,7 @@ def test_the_console_script_runs_with_the_yaml_parameters(process_graph):
 @pytest.mark.parametrize("parameter, says", [
     ("held_mode:=glue", "held_mode='glue' must be one of ['suction', 'rigid']"),
     ("timestep:=5.0", "Parameter timestep out of range"),
-    ("scene_file:=/nonexistent/scene.yaml", "No such file or directory"),
+    ("scene_file:=/nonexistent/scene.yaml", "/nonexistent/scene.yaml: no such file"),
     ("controller.kp:=[600.0,600.0,600.0,600.0,250.0,150.0,-50.0]", "controller.kp must be 7 "
      "finite numbers > 0"),
     ("controller.kd:=[50.0,50.0,50.0,50.0,30.0,25.0,.nan]", "controller.kd 7 finite numbers"),

@@ -292,17 +292,16 @@ class PackingMPC:
             # The arm from the running plan's own states (the hardware's PD holds it to them),
             # while it tracks them; the objects (and an arm off its plan) from the measured
             # state under the running plan's controls.
+            index = np.arange(x0.size)
+            qpos = index[optimizer._qpos][optimizer.world.arm_qpos]
+            qvel = index[optimizer._qvel][optimizer.world.arm_dof]
             reference = None
             if not switched and self._predicted_steps and 0 <= now + ahead <= self.options.horizon:
-                arm = np.arange(x0.size)[optimizer._qpos][optimizer.world.arm_qpos]
-                tracked = optimizer.X[max(now, 0), arm]
+                tracked = optimizer.X[max(now, 0), qpos]
                 if np.max(np.abs(tracked - measured.q)) < self.options.reference_tolerance:
                     reference = optimizer.X[now + ahead].copy()
             x0 = optimizer.predict(x0, ahead)
             if reference is not None:
-                w = optimizer.world
-                qpos = np.arange(x0.size)[optimizer._qpos][w.arm_qpos]
-                qvel = np.arange(x0.size)[optimizer._qvel][w.arm_dof]
                 x0[qpos], x0[qvel] = reference[qpos], reference[qvel]
             optimizer.shift(ahead + min(now, 0))
         self._predicted_steps = ahead

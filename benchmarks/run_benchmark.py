@@ -5,7 +5,8 @@
                      uninformed_pose] [--profile ideal|realistic|realistic_occluded]
                      [--workers 1] [--out DIR]
                      [--bags] [--free-space any|reachable|reduced|none] [--mode lockstep|realtime]
-                     [--time-limit 20] [--params YAML] [--insertion-path]
+                     [--time-limit 20] [--params YAML [YAML ...]] [--insertion-path]
+                     [--executor local|ray [--ray-address HOST:PORT] [--ray-cpus 2]]
 
 The scenes are generated once, up front, from --seed on (a seed whose scene cannot be made is
 skipped) and saved into DIR/scenes_<free space>, so every method packs exactly the same scenes.
@@ -26,6 +27,14 @@ overhead render before and after in DIR/images and, per method, a contact sheet 
 (DIR/failures_<method>.png), and with --bags a bag per trial in DIR/bags; DIR/trials.jsonl gets
 a line per trial as it ends. Ends with one JSON line: the success count of each method.
 
+--params: overlays {node: {parameter: value}} on the profile's. Several files, or a file with a
+grid ({grid: {"node.parameter": [values]}}), make variants: every trial runs once per variant, and
+the tables have a row per variant and method (load_variants).
+
+--executor ray: each worker's trials run as a Ray task (ray_executor.py), on a local Ray instance
+or the cluster at --ray-address, each task asking for --ray-cpus CPUs; the files written are the
+local executor's.
+
 --resume keeps the finished trials of DIR/trials.jsonl (a run interrupted with Ctrl-C, or one
 too long for a sitting) and runs only the others: the same scenes, methods and settings, which
 DIR/run.json records and a resume must match. Trials that ended in an error are run again. Each
@@ -43,14 +52,21 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 # ros_isolation, graph, trial and trial_metrics: in bringup_scripts/, this folder's sibling
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bringup_scripts"))
+from trial_worker import (  # noqa: E402
+    Trial,
+    Variant,
+    Worker,
+    WorkerSettings,
+    safe_name,
+    trial_key,
+)
+
 import ros_isolation  # noqa: E402
 
-IMAGES = "images"  # DIR/images: overhead renders of each failed trial, before and after
 FAILURES = ("timeout", "force_failure", "object_detached", "aborted", "error")
 METRICS = ("execution_time", "final_distance", "mean_ee_force", "m_pos", "m_rot", "m_per",
            "planning_time")
@@ -71,19 +87,6 @@ PAPER_HARDWARE = {  # Table I, 40 real scenes (success, force failure, detached,
 
 class BenchmarkError(RuntimeError):
     pass
-
-
-@dataclass(frozen=True)
-class Trial:
-    index: int
-    method: str
-    seed: int
-    scene_file: Path
-
-    @property
-    def key(self) -> tuple:
-        """What identifies the trial across runs (a resume matches results by it)."""
-        return trial_key(self.method, self.seed, self.scene_file.name)
 
 
 def make_scenes(first_seed: int, count: int, folder: Path, progress: bool = True,
@@ -151,14 +154,60 @@ def free_place_kind(flags: dict | None) -> str:
 FREE_PLACE_KINDS = ("reachable", "wall", "none")
 
 
-def trial_key(method: str, seed: int, scene_file: str) -> tuple:
-    return method, int(seed), scene_file
+def load_variants(paths: list[Path]) -> list[Variant]:
+    """The variants of --params: each YAML file is one overlay {node: {parameter: value}}, or
+    a grid, {grid: {"node.parameter": [values, ...]}, node: {...}}: one variant per
+    combination of the listed values, on top of the file's other entries. One variant in all
+    is unnamed (''); several are named by their file's stem, or by their grid values."""
+    import copy
+    import itertools
+
+    import yaml
+
+    variants = []
+    for path in paths:
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as error:
+            raise BenchmarkError(f"cannot read {path}: {error}") from None
+        if not isinstance(data, dict):
+            raise BenchmarkError(f"{path}: expected a mapping {{node: {{parameter: value}}}}")
+        grid = data.pop("grid", None)
+        for node, params in data.items():
+            if not isinstance(params, dict):
+                raise BenchmarkError(f"{path}: {node!r} must map parameters to values")
+        if grid is None:
+            variants.append(Variant(path.stem, data))
+            continue
+        if not isinstance(grid, dict) or not grid or not all(
+                isinstance(k, str) and "." in k and isinstance(v, list) and v
+                for k, v in grid.items()):
+            raise BenchmarkError(f"{path}: grid must map 'node.parameter' to a list of values")
+        for values in itertools.product(*grid.values()):
+            overlay = copy.deepcopy(data)
+            for key, value in zip(grid, values, strict=True):
+                node, parameter = key.split(".", 1)
+                overlay.setdefault(node, {})[parameter] = value
+            variants.append(Variant(",".join(f"{k}={v}" for k, v in zip(grid, values,
+                                                                        strict=True)), overlay))
+    if not variants:
+        return [Variant("", {})]
+    if len(variants) == 1:
+        return [Variant("", variants[0].overrides)]
+    names = [v.name for v in variants]
+    if len(set(names)) < len(names):
+        raise BenchmarkError(f"two --params variants share a name: {names}")
+    return variants
 
 
 def run_settings(args) -> dict:
     """What decides a trial's outcome besides its scene and method: a resume must match it."""
+    if len(args.variants) == 1:
+        overlays = {"overrides": args.variants[0].overrides}
+    else:
+        overlays = {"variants": [[v.name, v.overrides] for v in args.variants]}
     return {"seed": args.seed, "profile": args.profile, "free_space": args.free_space,
-            "mode": args.mode, "time_limit": args.time_limit, "overrides": args.extra,
+            "mode": args.mode, "time_limit": args.time_limit, **overlays,
             **({"insertion_path": True} if args.insertion_path else {})}
 
 
@@ -187,7 +236,8 @@ def finished_trials(out: Path, settings: dict, trials: list[Trial]) -> dict:
     for line in path.read_text().splitlines() if path.exists() else []:
         try:
             result = json.loads(line)
-            key = trial_key(result["method"], result["seed"], result["scene_file"])
+            key = trial_key(result["method"], result["seed"], result["scene_file"],
+                            result.get("variant", ""))
         except (ValueError, KeyError, TypeError):
             continue  # a line cut short when the run was killed
         if key in planned and result.get("outcome") != "error":
@@ -195,129 +245,23 @@ def finished_trials(out: Path, settings: dict, trials: list[Trial]) -> dict:
     return kept
 
 
-def plan_trials(scenes, methods) -> list[Trial]:
+def plan_trials(scenes, methods, variants: list[Variant] | None = None) -> list[Trial]:
     trials = []
-    for method in methods:
-        for seed, path in scenes:
-            trials.append(Trial(len(trials), method, seed, path))
+    for variant in variants or [Variant("", {})]:
+        for method in methods:
+            for seed, path in scenes:
+                trials.append(Trial(len(trials), method, seed, path, variant.name))
     return trials
 
 
-class Worker:
-    """One graph (per method) in its own ROS domain, running its share of the trials."""
-
-    def __init__(self, number: int, args, profiles: dict, on_done, domain: int):
-        self.number, self.args, self.profiles, self.on_done = number, args, profiles, on_done
-        self.domain = domain
-        self.error: Exception | None = None
-        self.stop = threading.Event()
-
-    def run(self, trials: list[Trial]) -> None:
-        try:
-            for method in dict.fromkeys(t.method for t in trials):
-                if self.stop.is_set():
-                    return
-                self._run_method(method, [t for t in trials if t.method == method])
-        except Exception as error:  # noqa: BLE001 - reported by the main thread
-            self.error = error
-
-    def _run_method(self, method: str, trials: list[Trial]) -> None:
-        import graph
-        import rclpy
-        import trial as trial_lib
-
-        args = self.args
-        overrides = trial_lib.graph_overrides(args.profile, method, args.mode == "lockstep",
-                                              args.extra, self.profiles)
-        overrides.setdefault("hardware", {})["scene_file"] = str(trials[0].scene_file)
-        overrides["hardware"]["render.output_dir"] = str(args.out / IMAGES)
-        env = ros_isolation.isolated_ros_env(domain_id=self.domain)
-        logs = args.out / "logs" / f"worker{self.number}_{method}"
-        context = rclpy.Context()
-        rclpy.init(context=context, domain_id=self.domain)
-        try:
-            with ros_isolation.NodeProcesses(env, logs) as processes:
-                graph.start_processes(processes, overrides)
-                lockstep = args.mode == "lockstep"
-                # In lockstep, estimates flow only once the runner steps the hardware (reset).
-                graph.wait_until_up(context, timeout=180.0, cancelled=self.stop.is_set,
-                                    estimates=not lockstep)
-                runner = trial_lib.TrialRunner(context=context, lockstep=lockstep,
-                                               insertion_path=args.insertion_path)
-                try:
-                    for t in trials:
-                        if self.stop.is_set():
-                            return
-                        self.on_done(t, self._run_trial(runner, processes, env, t))
-                finally:
-                    runner.close()
-        finally:
-            context.try_shutdown()
-
-    def _run_trial(self, runner, processes, env, t: Trial) -> dict:
-        import trial as trial_lib
-
-        started = time.monotonic()
-        bag = None
-        images: dict[str, str] = {}
-        name = f"{t.method}_{t.seed:06d}"
-        try:
-            runner.reset_to_file(t.scene_file)
-            if before := self._render(runner, f"{name}_before.png"):
-                images["before"] = before
-            if self.args.bags:
-                bag = self.args.out / "bags" / name
-                self._start_recorder(processes, bag, t)
-            result = runner.run(t.seed, t.method, reset=False, time_limit=self.args.time_limit,
-                                timeout=self.args.trial_timeout).as_dict()
-        except trial_lib.TrialError as error:
-            result = {"seed": t.seed, "method": t.method, "outcome": "error",
-                      "message": str(error)}
-        finally:
-            if bag is not None:
-                processes.stop("recorder", timeout=10.0)
-        if result["outcome"] == "success":  # pictures are for the failures
-            for image in images.values():
-                (self.args.out / image).unlink(missing_ok=True)
-        elif images:
-            if after := self._render(runner, f"{name}_after.png"):
-                images["after"] = after
-            result["images"] = images
-        result.update(trial=t.index, worker=self.number, scene_file=t.scene_file.name,
-                      trial_wall_time=time.monotonic() - started)
-        if bag is not None:
-            result["bag"] = str(bag.relative_to(self.args.out))
-        return result
-
-    def _render(self, runner, name: str) -> str:
-        """An overhead PNG of the hardware's scene in DIR/images ('' if it could not be made:
-        a picture never fails a trial)."""
-        import trial as trial_lib
-
-        try:
-            runner.render(name)
-        except trial_lib.TrialError:
-            return ""
-        return f"{IMAGES}/{name}"
-
-    def _start_recorder(self, processes, bag: Path, t: Trial) -> None:
-        import graph
-
-        bag.parent.mkdir(parents=True, exist_ok=True)
-        custom = [f"run_id=bench_{t.method}_{t.seed}", f"scene={t.scene_file.name}",
-                  f"seed={t.seed}", f"method={t.method}", f"profile={self.args.profile}"]
-        processes.start("recorder", [sys.executable, str(graph.REPO / "bringup_scripts" /
-                                                         "recorder.py"),
-                                     "--out", str(bag), "--custom", *custom])
-        time.sleep(1.5)  # discovery: the recorder subscribes before the goal starts
-
-
-def summarise(results: list[dict], methods) -> dict:
+def summarise(results: list[dict], methods, variants: list[str] | None = None) -> dict:
+    """Per method (per 'variant/method' when there are several variants): successes,
+    failures, metrics and the split by free place."""
     from trial_metrics import mean_std
 
     summary = {}
-    for method in methods:
-        rows = [r for r in results if r["method"] == method]
+    for variant, method in ((v, m) for v in variants or [""] for m in methods):
+        rows = [r for r in results if r["method"] == method and r.get("variant", "") == variant]
         ok = [r for r in rows if r["outcome"] == "success"]
         failures = {kind: sum(r["outcome"] == kind for r in rows) for kind in FAILURES}
         # As in the paper, execution time leaves out trials that ended early on a fault.
@@ -325,7 +269,9 @@ def summarise(results: list[dict], methods) -> dict:
         metrics = {name: mean_std(r.get(name) for r in (timed if name == "execution_time"
                                                         else rows)) for name in METRICS}
         replaced = [r for r in rows if r.get("new_placements", 0) > 0]
-        summary[method] = {"success": len(ok), "trials": len(rows), "failures": failures,
+        summary[f"{variant}/{method}" if variant else method] = {
+                           "method": method, "variant": variant,
+                           "success": len(ok), "trials": len(rows), "failures": failures,
                            "metrics": metrics,
                            # success / trials by the room each scene leaves (free_place_kind)
                            "by_free_place": {kind: {
@@ -353,7 +299,22 @@ def _trial_commits(summary: dict, config: dict) -> list[str]:
     if all(s["commits"] == [config.get("commit")] for s in summary.values()):
         return []
     return ["Trials ran at: " + "; ".join(
-        f"{LABELS.get(m, m)} {', '.join(s['commits'])}" for m, s in summary.items()), ""]
+        f"{_label(m, s)} {', '.join(s['commits'])}" for m, s in summary.items()), ""]
+
+
+def _label(key: str, s: dict) -> str:
+    """A table row's name: the method's, and its variant's when there are several."""
+    method = s.get("method", key)
+    return LABELS.get(method, method) + (f" · {s['variant']}" if s.get("variant") else "")
+
+
+def _variant_lines(config: dict) -> list[str]:
+    variants = config.get("variants") or []
+    if len(variants) < 2:
+        return []
+    return ["Variants (parameter overlays on the profile's):", "",
+            *(f"- `{name}`: `{json.dumps(overrides, sort_keys=True)}`"
+              for name, overrides in variants), ""]
 
 
 def results_markdown(summary: dict, config: dict) -> str:
@@ -364,13 +325,13 @@ def results_markdown(summary: dict, config: dict) -> str:
              f"{config['seed']} (free space {config.get('free_space', 'reduced')}), "
              f"{config['mode']} mode", "",
              f"Command: `{config['command']}`, at commit {config.get('commit', 'unknown')}", "",
-             *_trial_commits(summary, config),
+             *_trial_commits(summary, config), *_variant_lines(config),
              "| Method | Success | Force Failure | Object Detached | Exec Time (s) | Dist (cm) "
              "| Force (N) |", "|---|---|---|---|---|---|---|"]
     for method, s in summary.items():
         m = s["metrics"]
         lines.append(
-            f"| {LABELS.get(method, method)} | {s['success']} / {s['trials']} | "
+            f"| {_label(method, s)} | {s['success']} / {s['trials']} | "
             f"{s['failures']['force_failure']} / {s['trials']} | "
             f"{s['failures']['object_detached']} / {s['trials']} | "
             f"{_cell(m['execution_time'])} | {_cell(m['final_distance'], 100)} | "
@@ -379,8 +340,9 @@ def results_markdown(summary: dict, config: dict) -> str:
                 if s.get("new_placements", {}).get("trials")}
     if replaced:
         lines += ["", "New placements after a stalled INSERT (trials that used one, of them "
-                  "successful): " + ", ".join(f"{LABELS.get(m, m)} {n['trials']} ({n['success']})"
-                                              for m, n in replaced.items())]
+                  "successful): " + ", ".join(
+                      f"{_label(m, summary[m])} {n['trials']} ({n['success']})"
+                      for m, n in replaced.items())]
     lines += ["", "Success by the room the scene leaves: a free upright place the tool can reach "
               "/ free places only against a wall, where the tool cannot set it down / no free "
               "place at all (the carton must make its own room):", "",
@@ -389,11 +351,11 @@ def results_markdown(summary: dict, config: dict) -> str:
     for method, s in summary.items():
         cells = [f"{c['success']} / {c['trials']}" for c in
                  (s["by_free_place"][kind] for kind in FREE_PLACE_KINDS)]
-        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_label(method, s)} | " + " | ".join(cells) + " |")
     lines += ["", f"The paper ({source}):", "",
               "| Method | Success | Exec Time (s) | Dist (cm) | Force (N) |",
               "|---|---|---|---|---|"]
-    for method in summary:
+    for method in dict.fromkeys(s.get("method", k) for k, s in summary.items()):
         if method in paper:
             success, t, d, f = paper[method]
             lines.append(f"| {LABELS[method]} | {success} | {t[0]} ± {t[1]} | {d[0]} ± {d[1]} "
@@ -405,10 +367,20 @@ def results_markdown(summary: dict, config: dict) -> str:
         m = s["metrics"]
         other = ", ".join(f"{k} {v}" for k, v in s["failures"].items()
                           if v and k not in ("force_failure", "object_detached"))
-        lines.append(f"| {LABELS.get(method, method)} | {_cell(m['m_pos'], 1000, 2)} | "
+        lines.append(f"| {_label(method, s)} | {_cell(m['m_pos'], 1000, 2)} | "
                      f"{_cell(m['m_rot'], 57.29578, 2)} | {_cell(m['m_per'], 1, 2)} | "
                      f"{other or '-'} |")
     return "\n".join(lines) + "\n"
+
+
+def _group(r: dict) -> str:
+    """A trial's method, and its variant when the run has several: 'method@variant'."""
+    return r["method"] + (f"@{r['variant']}" if r.get("variant") else "")
+
+
+def _group_label(group: str) -> str:
+    method, _, variant = group.partition("@")
+    return LABELS.get(method, method) + (f" · {variant}" if variant else "")
 
 
 def failure_box_plots(results: list[dict], path: Path) -> Path:
@@ -421,16 +393,16 @@ def failure_box_plots(results: list[dict], path: Path) -> Path:
 
     panels = (("m_pos", "M_pos (mm)", 1000.0), ("m_rot", "M_rot (deg)", 57.29578),
               ("m_per", "M_per (objects / frame)", 1.0))
-    methods = list(dict.fromkeys(r["method"] for r in results))
+    methods = list(dict.fromkeys(_group(r) for r in results))
     fig, axes = plt.subplots(1, 3, figsize=(12, 4))
     for ax, (key, label, scale) in zip(axes, panels, strict=True):
         data, names = [], []
         for method in methods:
             for ok in (True, False):
-                values = [r[key] * scale for r in results if r["method"] == method
+                values = [r[key] * scale for r in results if _group(r) == method
                           and (r["outcome"] == "success") == ok and r.get(key) is not None]
                 data.append(values or [float("nan")])
-                names.append(f"{LABELS.get(method, method)}\n{'success' if ok else 'failed'}")
+                names.append(f"{_group_label(method)}\n{'success' if ok else 'failed'}")
         ax.boxplot(data, showmeans=True, whis=1.5,
                    medianprops={"color": "maroon"},
                    meanprops={"marker": "^", "markerfacecolor": "tab:blue",
@@ -455,8 +427,8 @@ def failure_contact_sheets(results: list[dict], out: Path, columns: int = 4,
     from PIL import Image
 
     sheets = []
-    for method in dict.fromkeys(r["method"] for r in results):
-        failed = [r for r in results if r["method"] == method and r["outcome"] != "success"
+    for method in dict.fromkeys(_group(r) for r in results):
+        failed = [r for r in results if _group(r) == method and r["outcome"] != "success"
                   and r.get("images", {}).get("after")
                   and (out / r["images"]["after"]).exists()
                   and (out / r["images"]["before"]).exists()][:most]
@@ -475,11 +447,11 @@ def failure_contact_sheets(results: list[dict], out: Path, columns: int = 4,
             distance = r.get("final_distance")
             where = f", {distance * 100:.1f} cm" if distance is not None else ""
             ax.set_title(f"seed {r['seed']}: {r['outcome']}{where}", fontsize=8)
-        total = sum(1 for r in results if r["method"] == method and r["outcome"] != "success")
-        fig.suptitle(f"{LABELS.get(method, method)}: {len(failed)} of {total} failures, "
+        total = sum(1 for r in results if _group(r) == method and r["outcome"] != "success")
+        fig.suptitle(f"{_group_label(method)}: {len(failed)} of {total} failures, "
                      "before | after (overhead)", fontsize=10)
         fig.tight_layout()
-        path = out / f"failures_{method}.png"
+        path = out / f"failures_{safe_name(method)}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         sheets.append(path)
@@ -507,7 +479,19 @@ def parse_args(argv):
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--time-limit", type=float, default=20.0, help="s of execution")
     parser.add_argument("--trial-timeout", type=float, default=600.0, help="s of wall time")
-    parser.add_argument("--params", type=Path, help="YAML {node: {parameter: value}} on top")
+    parser.add_argument("--params", type=Path, nargs="+", default=[], metavar="YAML",
+                        help="parameter overlays {node: {parameter: value}} on the profile's; "
+                             "several files (or a file with a grid: {\"node.parameter\": "
+                             "[values]}) run every trial once per variant, tabulated per "
+                             "variant")
+    parser.add_argument("--executor", choices=("local", "ray"), default="local",
+                        help="local: the workers as threads of this process (default); ray: "
+                             "each worker's trials as a Ray task (pip extra: ray)")
+    parser.add_argument("--ray-address", default="",
+                        help="the Ray cluster to run on (e.g. HEAD:6379; default: start a "
+                             "local Ray instance for the run)")
+    parser.add_argument("--ray-cpus", type=float, default=2.0,
+                        help="CPUs a worker's task asks Ray for (its graph's processes)")
     parser.add_argument("--insertion-path", action="store_true",
                         help="PackItIn's plans also search an insertion path (the planner's "
                              "insertion.* parameters) that its goals follow")
@@ -525,16 +509,33 @@ def parse_args(argv):
     profiles = trial_lib.load_profiles()
     if args.profile not in profiles:
         raise BenchmarkError(f"unknown profile {args.profile!r}; known: {sorted(profiles)}")
-    args.extra = {}
-    if args.params:
-        import yaml
-
+    args.variants = load_variants(args.params)
+    if args.executor == "ray":
         try:
-            args.extra = yaml.safe_load(args.params.read_text()) or {}
-        except (OSError, yaml.YAMLError) as error:
-            raise BenchmarkError(f"cannot read {args.params}: {error}") from None
+            import ray  # noqa: F401
+        except ImportError:
+            raise BenchmarkError("--executor ray needs Ray, an optional extra: install it "
+                                 "with `bash bringup_scripts/bootstrap.sh --with ray`") from None
+        if not (math.isfinite(args.ray_cpus) and args.ray_cpus > 0):
+            raise BenchmarkError("--ray-cpus must be finite and > 0")
     args.out = args.out.resolve()
     return args, profiles
+
+
+def run_local_workers(batches: list[list[Trial]], settings: WorkerSettings, on_done) -> list:
+    """Each batch on a Worker in a thread of this process, each in a ROS domain of its own;
+    Ctrl-C stops them after their current trial. The workers' errors."""
+    domains = ros_isolation.distinct_domain_ids(len(batches))
+    workers = [Worker(k, settings, on_done, domains[k]) for k in range(len(batches))]
+    threads = [threading.Thread(target=w.run, args=(batch,), daemon=True)
+               for w, batch in zip(workers, batches, strict=True)]
+    signal.signal(signal.SIGINT, lambda *_: [w.stop.set() for w in workers])
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        while thread.is_alive():
+            thread.join(0.2)
+    return [w.error for w in workers if w.error is not None]
 
 
 def source_version() -> str:
@@ -572,7 +573,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run_benchmark: {error}", file=sys.stderr)
         return 1
     flags = free_places(scenes, scene_folder)
-    trials = plan_trials(scenes, args.methods)
+    trials = plan_trials(scenes, args.methods, args.variants)
     settings = run_settings(args)
     try:
         kept = finished_trials(args.out, settings, trials) if args.resume else {}
@@ -611,18 +612,21 @@ def main(argv: list[str] | None = None) -> int:
             done = [r for r in results if r["outcome"] == "success"]
             bar.set_postfix_str(f"{len(done)} packed")
 
-    domains = ros_isolation.distinct_domain_ids(args.workers)
-    workers = [Worker(k, args, profiles, on_done, domains[k]) for k in range(args.workers)]
-    threads = [threading.Thread(target=w.run, args=(remaining[k::args.workers],), daemon=True)
-               for k, w in enumerate(workers)]
-    signal.signal(signal.SIGINT, lambda *_: [w.stop.set() for w in workers])
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        while thread.is_alive():
-            thread.join(0.2)
+    worker_settings = WorkerSettings(
+        out=args.out, profile=args.profile, mode=args.mode, time_limit=args.time_limit,
+        trial_timeout=args.trial_timeout, profiles=profiles,
+        variants={v.name: v.overrides for v in args.variants},
+        insertion_path=args.insertion_path, bags=args.bags)
+    # Trial i goes to worker i mod --workers, whichever executor runs the workers.
+    batches = [remaining[k::args.workers] for k in range(args.workers)]
+    if args.executor == "ray":
+        import ray_executor
+
+        errors = ray_executor.run_workers(batches, worker_settings, on_done,
+                                          address=args.ray_address, cpus=args.ray_cpus)
+    else:
+        errors = run_local_workers(batches, worker_settings, on_done)
     bar.close()
-    errors = [w.error for w in workers if w.error is not None]
     if errors:
         print(f"run_benchmark: a worker failed: {errors[0]} (logs in {args.out / 'logs'})",
               file=sys.stderr)
@@ -633,12 +637,13 @@ def main(argv: list[str] | None = None) -> int:
     config = {"scenes": len(scenes), "seed": args.seed, "seeds": [s for s, _ in scenes],
               "methods": args.methods, "profile": args.profile, "workers": args.workers,
               "free_space": args.free_space, "mode": args.mode, "time_limit": args.time_limit,
-              "insertion_path": args.insertion_path,
-              "overrides": args.extra,
+              "insertion_path": args.insertion_path, "executor": args.executor,
+              "overrides": args.variants[0].overrides if len(args.variants) == 1 else {},
+              "variants": [[v.name, v.overrides] for v in args.variants if v.name],
               "command": command, "commit": version,
               "commits": sorted({r.get("commit", "unknown") for r in results}),
               "resumed_trials": len(kept), "wall_time": time.monotonic() - started}
-    summary = summarise(results, args.methods)
+    summary = summarise(results, args.methods, [v.name for v in args.variants])
     (args.out / "results.json").write_text(json.dumps(
         {"config": config, "methods": summary, "trials": results}, indent=2) + "\n")
     (args.out / "results.md").write_text(results_markdown(summary, config))

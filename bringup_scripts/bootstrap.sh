@@ -4,9 +4,19 @@
 # installed editable (so their console scripts exist). Idempotent: each step runs only when its
 # inputs changed since the last successful run (hashes kept in .venv/.packitin-stamps).
 #
-# Usage: bash bringup_scripts/bootstrap.sh        (PYTHON=/path/to/python3.12 to choose one)
+# Usage: bash bringup_scripts/bootstrap.sh [--with ray]   (PYTHON=/path/to/python3.12 to choose one)
+#   --with ray: also the optional extra in requirements-ray.lock (run_benchmark.py --executor ray)
 # Sourced by run_demo.sh and run_tests.sh; prints nothing when everything is up to date.
 set -euo pipefail
+
+extras=()
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --with) [[ "${2:-}" == "ray" ]] || { echo "bootstrap: --with takes: ray" >&2; exit 2; }
+            extras+=("$2"); shift 2 ;;
+    *) echo "bootstrap: unknown argument $1 (usage: bootstrap.sh [--with ray])" >&2; exit 2 ;;
+  esac
+done
 
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$repo/.venv"
@@ -64,6 +74,16 @@ if ! stamp_ok deps "$deps_hash"; then
   quiet_pip install --no-deps -r "$repo/requirements.lock" || die "pip could not install requirements.lock"
   stamp_set deps "$deps_hash"
 fi
+
+# 2b. Optional extras, each pinned in requirements-<extra>.lock.
+for extra in "${extras[@]}"; do
+  extra_hash="$(hash_files "requirements-$extra.lock" requirements.lock)"
+  if ! stamp_ok "extra-$extra" "$extra_hash"; then
+    echo "bootstrap: installing the optional extra '$extra' (requirements-$extra.lock)"
+    quiet_pip install --no-deps -r "$repo/requirements-$extra.lock" || die "pip could not install requirements-$extra.lock"
+    stamp_set "extra-$extra" "$extra_hash"
+  fi
+done
 
 # 3. The interfaces, built with the venv's CMake against the venv's ROS wheels, installed into it.
 msgs_hash="$(hash_files $(cd "$repo" && find packitin_msgs -type f | sort) requirements.lock)"

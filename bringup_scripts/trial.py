@@ -123,6 +123,9 @@ class TrialResult:
     insertion_path_points: int = 0
     insertion_path_reached: bool | None = None
     insertion_search_time: float | None = None
+    # Settling bursts the lockstep reset ran before the plan (1 unless no estimate of the
+    # settled scene came and it settled again: then the planner saw a scene settled longer).
+    settling_bursts: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -169,6 +172,7 @@ class TrialRunner:
         self.render_client = n.create_client(RenderImage, "/hardware/render")
         self.action = ActionClient(n, PackObject, "/pack_object")
         self._estimates_since_reset = 0
+        self.settling_bursts = 0  # of the last reset (lockstep)
         self._estimate_stamp = -math.inf  # s (sim time) of the newest estimate
         self._estimate_frame = -math.inf  # s of the newest mocap frame in it
         self._thread = threading.Thread(target=self._spin, name="trial_spin", daemon=True)
@@ -275,6 +279,7 @@ class TrialRunner:
                            lambda m: m.source_file == path, timeout)
 
     def _reset(self, request, is_new_scene, timeout: float):
+        self.settling_bursts = 0
         with self._lock:
             self.scene = None
         response = self._call(self.reset_client, request, timeout)
@@ -298,6 +303,7 @@ class TrialRunner:
         # from there until the MPC commands it.)
         for _ in range(3):  # discovery may still be under way: settle again if nothing came
             settled = self.step(self.SETTLE_STEPS, timeout)
+            self.settling_bursts += 1
             settled_estimate = lambda t=settled: (self._estimates_since_reset >= 3  # noqa: E731
                                                   and self._estimate_stamp >= t - 1e-6)
             try:
@@ -441,4 +447,4 @@ class TrialRunner:
             pack_pose=pose(plan.pack_pose.pose), new_placements=int(result.new_placements),
             final_pack_pose=pose(result.pack_pose.pose),
             final_collision_objects=list(result.collision_objects),
-            **insertion_summary(plan.insertion_path))
+            settling_bursts=self.settling_bursts, **insertion_summary(plan.insertion_path))

@@ -1,12 +1,15 @@
 """benchmarks/run_benchmark.py on two scenes (short trials): every file with its documented
-keys, and the same seed giving the same trials."""
+keys, the same seed giving the same trials on the local executor and on Ray, Ctrl-C of a Ray
+run, resumes and parameter variants."""
 
 from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -26,12 +29,13 @@ def _benchmark(out: Path, params: Path, *extra):
 
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory):
+    """The same benchmark twice: on the local executor (a) and on a local Ray instance (b)."""
     root = tmp_path_factory.mktemp("benchmark")
     params = root / "graph.yaml"
     params.write_text("planner:\n  num_samples: 30\n")
     runs = []
-    for name in ("a", "b"):
-        proc = _benchmark(root / name, params)
+    for name, executor in (("a", "local"), ("b", "ray")):
+        proc = _benchmark(root / name, params, "--executor", executor)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         runs.append((root / name, proc))
     return runs
@@ -83,21 +87,93 @@ def test_a_two_scene_benchmark_writes_every_file_with_its_keys(two_runs):
     assert sorted(json.loads(line)["trial"] for line in lines) == list(range(6))
 
 
-@pytest.mark.xfail(strict=False, reason="rarely (2 trials of 52 seen), no estimate of the "
-                   "settled moment reaches the trial runner within 30 s; it settles the scene "
-                   "again, and the planner plans from a scene settled 1 s instead of 0.5 s")
-def test_the_same_seed_gives_the_same_trials(two_runs):
+def test_the_same_seed_gives_the_same_trials_on_ray_as_locally(two_runs):
     # The planner's choice turns on microns of its input (once 1.6 degrees of yaw, once a
     # lasting penetration apart), so this needs the settled scene bit for bit: a reset scene
     # that does not run on by itself in lockstep, and the estimate of its last mocap frame.
     (a, _), (b, _) = two_runs
-    first = json.loads((a / "results.json").read_text())["trials"]
-    second = json.loads((b / "results.json").read_text())["trials"]
-    assert [(t["method"], t["seed"], t["outcome"], t["collision_objects"]) for t in first] == \
-        [(t["method"], t["seed"], t["outcome"], t["collision_objects"]) for t in second]
-    for x, y in zip(first, second, strict=True):
+    local, ray = (json.loads((run / "results.json").read_text()) for run in (a, b))
+    assert local["config"]["executor"] == "local" and ray["config"]["executor"] == "ray"
+    assert sorted(local) == sorted(ray) and sorted(local["config"]) == sorted(ray["config"])
+    assert sorted(local["methods"]) == sorted(ray["methods"])
+    first, second = local["trials"], ray["trials"]
+    assert [sorted(t) for t in first] == [sorted(t) for t in second]
+    assert [(t["method"], t["seed"], t["worker"]) for t in first] == \
+        [(t["method"], t["seed"], t["worker"]) for t in second]
+    for t in second:  # the Ray task's pictures reached the run's folder
+        for image in t["images"].values():
+            assert (b / image).read_bytes()[:4] == b"\x89PNG"
+    assert (b / "logs" / "worker0_packitin" / "mpc.log").stat().st_size > 0
+    # A reset that settled the scene again (no estimate of the settled moment came in time)
+    # plans from another scene: compare the trials that settled once in both runs.
+    same = [(x, y) for x, y in zip(first, second, strict=True)
+            if x["settling_bursts"] == y["settling_bursts"] == 1]
+    assert len(same) >= 4, [(x["settling_bursts"], y["settling_bursts"])
+                            for x, y in zip(first, second, strict=True)]
+    for x, y in same:
+        assert (x["outcome"], x["collision_objects"]) == (y["outcome"], y["collision_objects"])
         assert x["pack_pose"] == pytest.approx(y["pack_pose"], abs=2e-3)
         assert x["plan_cost"] == pytest.approx(y["plan_cost"], rel=0.05, abs=1e-3)
+
+
+SCRATCH = "packitin_benchmark_"  # ray_executor's task scratch folders, named in the nodes' argv
+
+
+def _graph_processes(ignore: frozenset = frozenset()) -> set[int]:
+    """Live processes (pids) started on a Ray task's scratch folder (its graph's nodes)."""
+    found = set()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) in ignore:
+            continue
+        try:
+            argv = (proc / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if SCRATCH in argv and "pytest" not in argv:
+            found.add(int(proc.name))
+    return found
+
+
+def test_ctrl_c_of_a_ray_run_keeps_its_finished_trials_and_leaves_no_graph(tmp_path):
+    before = frozenset(_graph_processes())  # none, unless another run is going on
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, str(SCRIPT), "--scenes", "3", "--seed", "5", "--time-limit", "0.6",
+         "--methods", "packitin", "--executor", "ray", "--out", str(out)],
+        env=ros_isolation.isolated_ros_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    try:
+        deadline = time.monotonic() + 300
+        lines = out / "trials.jsonl"
+        while not (lines.exists() and lines.read_text().strip()):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.2)
+        assert _graph_processes(before), "the task's graph runs on its scratch folder"
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr[-3000:]
+    finished = [json.loads(line) for line in lines.read_text().splitlines()]
+    assert 1 <= len(finished) < 3 and all(t["outcome"] == "timeout" for t in finished)
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["trials"]) == len(finished)
+    deadline = time.monotonic() + 20  # node processes end on their parent's death, in moments
+    while _graph_processes(before) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert _graph_processes(before) == set()
+
+
+def test_without_ray_the_ray_executor_exits_with_one_line_saying_what_to_install(tmp_path):
+    run = ("import runpy, sys; sys.modules['ray'] = None; "  # an environment without Ray
+           f"sys.path.insert(0, {str(SCRIPT.parent)!r}); "  # as when run as a script
+           f"sys.argv = ['run_benchmark.py', '--executor', 'ray', '--out', {str(tmp_path)!r}]; "
+           f"runpy.run_path({str(SCRIPT)!r}, run_name='__main__')")
+    proc = subprocess.run([sys.executable, "-c", run], env=ros_isolation.isolated_ros_env(),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0, proc.stderr
+    assert "bootstrap.sh --with ray" in proc.stderr and not list(tmp_path.iterdir())
 
 
 def test_a_resumed_benchmark_runs_only_the_trials_it_lacks(two_runs, tmp_path):
@@ -168,3 +244,60 @@ def test_the_mpc_is_told_how_each_profiles_tool_holds_the_object():
             assert overrides["mpc"]["held_mode"] == held
     chosen = trial.graph_overrides("ideal", "packitin", True, {"mpc": {"held_mode": "suction"}})
     assert chosen["mpc"]["held_mode"] == "suction"  # an explicit choice stays
+
+
+def test_params_files_and_grids_become_named_variants(tmp_path):
+    import run_benchmark
+
+    one = tmp_path / "slow.yaml"
+    one.write_text("mpc:\n  predict_delay: 0.1\n")
+    grid = tmp_path / "sweep.yaml"
+    grid.write_text("planner:\n  num_samples: 30\n"
+                    "grid:\n  mpc.thresholds.path_lag: [0.02, 0.05]\n  planner.seed_offset: [1]\n")
+    assert run_benchmark.load_variants([]) == [run_benchmark.Variant("", {})]
+    # One overlay in all: unnamed, as a run without variants.
+    assert run_benchmark.load_variants([one]) == [
+        run_benchmark.Variant("", {"mpc": {"predict_delay": 0.1}})]
+    variants = run_benchmark.load_variants([one, grid])
+    assert [v.name for v in variants] == [
+        "slow", "mpc.thresholds.path_lag=0.02,planner.seed_offset=1",
+        "mpc.thresholds.path_lag=0.05,planner.seed_offset=1"]
+    assert variants[2].overrides == {"planner": {"num_samples": 30, "seed_offset": 1},
+                                     "mpc": {"thresholds.path_lag": 0.05}}
+    assert variants[1].overrides["planner"] == {"num_samples": 30, "seed_offset": 1}
+    for text, why in (("- 1\n", "expected a mapping"), ("mpc: 3\n", "must map parameters"),
+                      ("grid:\n  nodot: [1]\n", "grid must map"),
+                      ("grid:\n  mpc.x: []\n", "grid must map"), ("mpc: [\n", "cannot read")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text)
+        with pytest.raises(run_benchmark.BenchmarkError, match=why):
+            run_benchmark.load_variants([bad])
+    with pytest.raises(run_benchmark.BenchmarkError, match="share a name"):
+        run_benchmark.load_variants([one, one])
+
+
+def test_a_sweep_runs_each_trial_per_variant_and_tabulates_them_apart(tmp_path):
+    grid = tmp_path / "sweep.yaml"
+    grid.write_text("grid:\n  planner.num_samples: [20, 30]\n")
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--scenes", "1", "--seed", "5", "--time-limit", "0.6",
+         "--methods", "packitin", "--out", str(out), "--params", str(grid)],
+        env=ros_isolation.isolated_ros_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    names = ["planner.num_samples=20", "planner.num_samples=30"]
+    results = json.loads((out / "results.json").read_text())
+    assert [t["variant"] for t in results["trials"]] == names
+    assert sorted(results["methods"]) == [f"{n}/packitin" for n in names]
+    assert [name for name, _ in results["config"]["variants"]] == names
+    for name in names:
+        row = results["methods"][f"{name}/packitin"]
+        assert (row["method"], row["variant"], row["trials"]) == ("packitin", name, 1)
+        # each variant ran its own graph, with its own overlay
+        log = (out / "logs" / f"worker0_packitin_{name}" / "planner.log").read_text()
+        assert f"S={name.split('=')[1]}," in log
+    markdown = (out / "results.md").read_text()
+    for name in names:
+        assert f"| PackItIn · {name} | 0 / 1 |" in markdown and f"`{name}`" in markdown
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {f"{n}/packitin": 0
+                                                               for n in names}

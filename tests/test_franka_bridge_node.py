@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Duration
+from fake_trajectory_controller import FakeTrajectoryController
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.parameter import Parameter
@@ -59,9 +60,14 @@ class FakeFranka:
     gravity), the broadcaster's wrench, the trajectory controller's topic, vacuum services
     and natnet_ros2-style poses."""
 
-    def __init__(self, graph):
+    def __init__(self, graph, rules: str = "jazzy", moves: bool = False):
+        """rules: the joint_trajectory_controller whose acceptance rules apply (its refusals
+        in self.controller.refused); moves: the joints follow what it accepts (else they stay
+        at HOME, as tests of the bridge's own checks expect)."""
         self.node = n = graph.create_node("fake_franka")
         self.q = HOME.copy()
+        self.controller = FakeTrajectoryController(FR3, HOME, rules)
+        self.moves = moves
         self.tau_measured = model_gravity(self.q) + 0.5
         self.wrench = np.zeros(6)          # franka's sign: what the robot exerts
         self.send_wrench = True            # False: the broadcaster's wrench stream stops
@@ -75,7 +81,7 @@ class FakeFranka:
         self.pub_poses = {b: n.create_publisher(PoseStamped, f"/{b}/pose", 10)
                           for b in (*BODIES, "crate")}
         n.create_subscription(JointTrajectory, "/joint_trajectory_controller/joint_trajectory",
-                              self.trajectories.append, 10)
+                              self._on_trajectory, 10)
         for name in ("vacuum", "dropoff", "stop"):
             n.create_service(Trigger, f"/vacuum_gripper/{name}", self._pump(name))
         n.create_timer(0.01, self._tick)
@@ -88,7 +94,17 @@ class FakeFranka:
             return response
         return serve
 
+    def _now(self) -> float:
+        return self.node.get_clock().now().nanoseconds * 1e-9
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        self.trajectories.append(msg)
+        self.controller.receive(msg, self._now())
+
     def _tick(self) -> None:
+        if self.moves:
+            self.controller.advance(self._now(), 0.01)
+            self.q = self.controller.q.copy()
         try:
             self._publish()
         except RCLError:
@@ -99,7 +115,8 @@ class FakeFranka:
         stamp = self.node.get_clock().now().to_msg()
         msg = JointState(name=["fr3_finger_joint1", *reversed(FR3)],
                          position=[0.04, *reversed(self.q.tolist())],
-                         velocity=[0.0] * 8,
+                         velocity=[0.0, *reversed(self.controller.qd.tolist())] if self.moves
+                         else [0.0] * 8,
                          effort=[0.0, *reversed(self.tau_measured.tolist())])
         msg.header.stamp = stamp
         msg.header.frame_id = ""
@@ -244,10 +261,11 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
     sent = wait_trajectories(graph, franka, 1, "the forwarded plan")
     assert list(sent.joint_names) == FR3
     assert from_time(sent.header.stamp) > 0  # the plan's own start time
-    for point, (t, q, qd, _) in zip(sent.points, points, strict=True):
+    for i, (point, (t, q, qd, _)) in enumerate(zip(sent.points, points, strict=True)):
         assert from_time(point.time_from_start) == pytest.approx(t)
         np.testing.assert_allclose(point.positions, q)
-        np.testing.assert_allclose(point.velocities, qd)
+        # the last point at rest, as the controller's default allows
+        np.testing.assert_allclose(point.velocities, qd if i < len(points) - 1 else 0.0)
         np.testing.assert_allclose(point.effort, FF, atol=1e-9)  # gravity removed
     ours.wait("/robot_status", lambda m: m.mode == RobotStatus.MODE_TRACKING)
 
@@ -290,6 +308,61 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
     count = len(franka.trajectories)
     ours.send(plan())
     assert not is_stop(wait_trajectories(graph, franka, count + 1, "a plan after clearing"))
+
+
+def _settled(graph, franka, what: str, timeout: float = 10.0) -> np.ndarray:
+    """The fake arm's joints once they have stopped moving."""
+    graph.wait_for(lambda: franka.controller.accepted and not np.any(franka.controller.qd)
+                   and franka.controller._active is not None
+                   and franka.node.get_clock().now().nanoseconds * 1e-9
+                   > franka.controller.accepted[-1][1]
+                   + from_time(franka.controller.accepted[-1][0].points[-1].time_from_start),
+                   timeout, what)
+    return franka.controller.q.copy()
+
+
+@pytest.mark.parametrize("rules,send_effort", [("jazzy", True), ("humble", False)])
+def test_the_controller_accepts_every_command_and_the_arm_follows_the_plan(
+        in_process_graph, rules, send_effort):
+    graph = in_process_graph
+    franka, ours = FakeFranka(graph, rules=rules, moves=True), Graph(graph)
+    bridge = start_bridge(graph, **{"commands.send_effort": send_effort,
+                                    "commands.timeout": 0.5})
+    ours.robot_clock = bridge._robot_now
+    ours.wait("/joint_states")
+    points = plan(n=5, dt=0.25, velocity=0.2)  # joint 1 on by 0.2 rad in 1 s
+    ours.send(points)
+    sent = wait_trajectories(graph, franka, 1, "the forwarded plan")
+    assert bool(sent.points[0].effort) == send_effort
+    # The plan ends, no successor comes: the bridge's stop, and the arm settles.
+    stop = wait_trajectories(graph, franka, 2, "the command-timeout stop")
+    assert not stop.points[0].effort and not any(stop.points[-1].velocities)
+    q = _settled(graph, franka, "the arm at rest after the stop")
+    assert franka.controller.refused == [], franka.controller.refused
+    assert q[0] - HOME[0] > 0.05  # it followed the plan before it stopped
+    np.testing.assert_allclose(q[1:], HOME[1:], atol=1e-9)
+
+
+def test_a_plan_the_controller_refuses_leaves_the_arm_and_the_stop_after_it_settles_it(
+        in_process_graph):
+    graph = in_process_graph
+    franka = FakeFranka(graph, rules="humble", moves=True)  # refuses efforts
+    ours = Graph(graph)
+    bridge = start_bridge(graph)  # sends them (commands.send_effort: true)
+    ours.robot_clock = bridge._robot_now
+    ours.wait("/joint_states")
+    ours.send(plan())
+    wait_trajectories(graph, franka, 1, "the forwarded plan")
+    graph.wait_for(lambda: franka.controller.refused, 5.0, "the controller's refusal")
+    assert "effort" in franka.controller.refused[0] and not franka.controller.accepted
+    bad = plan()
+    bad[1][1][0] = math.nan  # refused by the bridge, which stops the robot
+    ours.send(bad)
+    stop = wait_trajectories(graph, franka, 2, "the bridge's stop")
+    assert is_stop(stop)
+    q = _settled(graph, franka, "the arm at rest after the stop")
+    assert len(franka.controller.refused) == 1 and len(franka.controller.accepted) == 1
+    np.testing.assert_allclose(q, HOME, atol=1e-9)
 
 
 def test_without_a_fresh_wrench_a_running_plan_is_stopped_and_plans_are_refused(setup):

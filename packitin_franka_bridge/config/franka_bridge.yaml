@@ -33,6 +33,10 @@ franka_bridge:
       max_start_error: 0.2         # rad between the plan now and the measured joints
       max_hold_jump: 0.05          # rad a one-point plan (a hold) may be from the joints
       stop_deceleration: 5.0       # rad/s^2: a stop slows the joints to rest, then holds
+      send_effort: true            # feed-forward efforts: joint_trajectory_controller >= 4.22.0
+                                   # (Jazzy); false on Humble or older Jazzy (they refuse them)
+      zero_final_velocity: true    # a plan's last point at rest (the controller's default
+                                   # allow_nonzero_velocity_at_trajectory_end: false)
       max_plan_jump: 0.1           # rad a new plan may be from the running plan now
       position_margin: 0.0         # rad kept clear of the joint limits
       step_velocity_tolerance: 1.2 # x the velocity limits, implied by successive points

@@ -130,6 +130,15 @@ class FrankaBridgeNode(Node):
                              "the lowest x, y, z of the box the tool tip stays in"),
             workspace_high=ro("workspace.high", list(CheckConfig.workspace_high), "m: its "
                               "highest x, y, z (a plan leaving it is refused)"),
+            # What the robot's joint_trajectory_controller (ros2_controllers) accepts:
+            send_effort=ro("commands.send_effort", True, "send plans' efforts, as feed-forward "
+                           "on the controller's effort interface: ros2_controllers >= 4.22.0 "
+                           "(Jazzy); false for Humble and Jazzy before 4.22.0, whose controller "
+                           "refuses trajectories with efforts (stops and holds carry none)"),
+            zero_final_velocity=ro("commands.zero_final_velocity", True, "send a plan's last "
+                                   "point at rest: the controller's "
+                                   "allow_nonzero_velocity_at_trajectory_end is false by "
+                                   "default on Jazzy, refusing anything else"),
             stop_deceleration=ro("commands.stop_deceleration", 5.0, "rad/s^2 a stop slows the "
                                  "fastest joint at (the others in step) before holding",
                                  low=0.01, high=100.0),
@@ -506,9 +515,12 @@ class FrankaBridgeNode(Node):
         msg = JointTrajectory(joint_names=list(self.names.franka))
         if stamp is not None:
             msg.header.stamp = stamp
+        efforts = kind == "plan" and self.params["send_effort"]  # a stop's are zeros
+        last = len(plan.times) - 1 if self.params["zero_final_velocity"] else -1
         msg.points = [JointTrajectoryPoint(positions=plan.positions[i].tolist(),
-                                           velocities=plan.velocities[i].tolist(),
-                                           effort=plan.efforts[i].tolist(),
+                                           velocities=[0.0] * 7 if i == last
+                                           else plan.velocities[i].tolist(),
+                                           effort=plan.efforts[i].tolist() if efforts else [],
                                            time_from_start=_duration(float(t)))
                       for i, t in enumerate(plan.times)]
         if self.dry_run:

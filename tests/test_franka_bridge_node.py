@@ -553,3 +553,18 @@ def test_the_estimator_runs_unchanged_on_the_bridge(setup, tmp_path):
     p = state.pose.position
     np.testing.assert_allclose([p.x, p.y, p.z], tuna[0], atol=1e-6)
     assert estimator.dropped.get("joint_names", 0) == 0
+
+
+def test_the_joint_limits_are_the_datasheet_of_the_robot_type_unless_given(in_process_graph):
+    from packitin_franka_bridge.commands import FR3_DATASHEET
+
+    graph = in_process_graph
+    fr3 = start_bridge(graph)  # joint_prefix fr3_
+    np.testing.assert_allclose(fr3.limits.lower, FR3_DATASHEET[0])
+    np.testing.assert_allclose(fr3.limits.velocity, FR3_DATASHEET[2])
+    assert fr3.limits.upper[5] > panda.JOINT_UPPER[5]  # the FR3's joint 6 reaches further
+    panda_bridge = graph.add(FrankaBridgeNode(context=graph.context, parameter_overrides=[
+        Parameter("joint_prefix", value="panda_"),
+        Parameter("limits.velocity", value=[1.0] * 7)]))
+    np.testing.assert_allclose(panda_bridge.limits.lower, panda.JOINT_LOWER)
+    np.testing.assert_allclose(panda_bridge.limits.velocity, 1.0)  # given: taken

@@ -42,11 +42,8 @@ franka_bridge:
       step_velocity_tolerance: 1.2 # x the velocity limits, implied by successive points
       timeout: 0.25                # s without a new plan while one runs: stop
       state_timeout: 0.1           # s without franka joint states: refuse commands
-    limits:                        # the Panda datasheet (an FR3 has other limits)
-      lower: [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973]
-      upper: [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]
-      velocity: [2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]
-      torque: [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
+    # limits.lower, .upper, .velocity, .torque: unset, the datasheet of the robot joint_prefix
+    # names (panda_: the Panda's, fr3_: the FR3's); set all four to override.
     workspace:                     # m, base frame: the box the tool tip stays in (the
       low: [0.25, -0.40, 0.08]     # container and the way to it); a plan leaving it is
       high: [0.85, 0.40, 0.80]     # refused

@@ -40,7 +40,6 @@ from std_msgs.msg import Bool, Float64
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from packitin_core import panda
 from packitin_core.messages import scene_description
 from packitin_core.poses import PoseError
 from packitin_core.ros_util import (
@@ -87,6 +86,7 @@ class FrankaBridgeNode(Node):
     def __init__(self, **kwargs):
         super().__init__("franka_bridge", **kwargs)
         ro = lambda *a, **k: declare(self, *a, read_only=True, **k)
+        robot = lambda: Limits.datasheet(self.get_parameter("joint_prefix").value)  # noqa: E731
         self.params = prm = dict(
             dry_run=ro("dry_run", True, "do everything but publish commands or call the pump; "
                        "log what would be sent"),
@@ -162,10 +162,12 @@ class FrankaBridgeNode(Node):
                                "before a stop is sent", low=0.01, high=10.0),
             state_timeout=ro("commands.state_timeout", 0.1, "s without franka joint states "
                              "after which commands are refused", low=0.001, high=10.0),
-            lower=ro("limits.lower", panda.JOINT_LOWER.tolist(), "rad"),
-            upper=ro("limits.upper", panda.JOINT_UPPER.tolist(), "rad"),
-            velocity=ro("limits.velocity", panda.VELOCITY_LIMITS.tolist(), "rad/s"),
-            torque=ro("limits.torque", panda.TORQUE_LIMITS.tolist(), "Nm"),
+            # default: the datasheet of the robot type joint_prefix names (declared above)
+            lower=ro("limits.lower", robot().lower.tolist(), "rad (default: joint_prefix's "
+                     "robot's datasheet, Panda or FR3)"),
+            upper=ro("limits.upper", robot().upper.tolist(), "rad (default: its datasheet)"),
+            velocity=ro("limits.velocity", robot().velocity.tolist(), "rad/s (its datasheet)"),
+            torque=ro("limits.torque", robot().torque.tolist(), "Nm (its datasheet)"),
             force_limit=ro("safety.force_limit", 30.0, "N of external force that latches a "
                            "force stop until ~/clear_fault; 0 = off", low=0.0, high=1e4),
             backend=ro("pump.backend", "trigger", "trigger: vacuum / dropoff / stop "

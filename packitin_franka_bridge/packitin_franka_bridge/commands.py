@@ -177,6 +177,24 @@ class Limits:
                 np.any(self.torque <= 0):
             raise ValueError("limits: lower < upper and positive velocity and torque limits")
 
+    @classmethod
+    def datasheet(cls, joint_prefix: str) -> Limits:
+        """The limits of the robot type franka's joint names say: fr3_ an FR3's, else a
+        Panda's."""
+        if joint_prefix == "fr3_":
+            return cls(*(np.array(v, float) for v in FR3_DATASHEET))
+        return cls()
+
+
+# Franka Research 3 datasheet (franka docs, "Limits for Franka Research 3"): q_min, q_max,
+# qd_max, tau_max. Its joint 4 and 6 ranges differ from the Panda's, where our model plans.
+FR3_DATASHEET = (
+    (-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159),
+    (2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159),
+    (2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26),
+    (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0),
+)
+
 
 @dataclass(frozen=True)
 class CheckConfig:

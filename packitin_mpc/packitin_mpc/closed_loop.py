@@ -108,4 +108,5 @@ class ClosedLoop:
 
     def _command(self, plan: Plan) -> None:
         e = self.emulator
-        e.command(e.validate(list(panda.JOINT_NAMES), plan_points(plan), plan.start_time))
+        points = plan_points(plan, self.mpc.options.joint_margin)
+        e.command(e.validate(list(panda.JOINT_NAMES), points, plan.start_time))

@@ -66,6 +66,9 @@ class MPCOptions:
     # ... with the arm taken from the running plan's states while the measured joints are within
     # this (rad) of them.
     reference_tolerance: float = 0.05
+    # rad: plans are sent this far inside the joint limits, beyond the robot-side margin (the
+    # franka bridge's commands.position_margin) so that what is sent is never refused for it.
+    joint_margin: float = 0.03
 
 
 @dataclass
@@ -316,9 +319,11 @@ class PackingMPC:
         return Plan(measured.time + ahead * dt, times, q, qd, efforts, stage, stats, held)
 
 
-def plan_points(plan: Plan) -> list[dict]:
-    """The plan as trajectory points, inside the joint and velocity limits."""
-    positions = np.clip(plan.positions, panda.JOINT_LOWER, panda.JOINT_UPPER)
+def plan_points(plan: Plan, joint_margin: float = 0.0) -> list[dict]:
+    """The plan as trajectory points, joint_margin (rad) inside the joint limits and inside the
+    velocity and torque limits."""
+    positions = np.clip(plan.positions, panda.JOINT_LOWER + joint_margin,
+                        panda.JOINT_UPPER - joint_margin)
     velocities = np.clip(plan.velocities, -panda.VELOCITY_LIMITS, panda.VELOCITY_LIMITS)
     efforts = np.clip(plan.efforts, -panda.TORQUE_LIMITS, panda.TORQUE_LIMITS)
     return [dict(time=float(t), positions=positions[i].tolist(),

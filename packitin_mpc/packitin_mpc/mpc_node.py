@@ -354,6 +354,10 @@ class MpcNode(Node):
                             "meanwhile) and stamp the plan then, for the time a plan takes to "
                             "reach the robot in real time; 0 = from the measured state",
                             low=0.0, high=0.5),
+            joint_margin=p("joint_margin", options.joint_margin, "rad: plans and holds are "
+                           "sent this far inside the joint limits (more than the robot side's "
+                           "margin, the franka bridge's commands.position_margin)", low=0.0,
+                           high=0.3),
             path_feedforward=p("path_feedforward", options.path_feedforward, "an INSERT "
                                "that follows an insertion path adds this times the search's "
                                "push along it to the plan's efforts (0 = off)", low=0.0,
@@ -395,6 +399,7 @@ class MpcNode(Node):
             path_blind=bool(prm["path_blind"]),
             path_feedforward=float(prm["path_feedforward"]),
             predict_delay=float(prm["predict_delay"]),
+            joint_margin=float(prm["joint_margin"]),
             thresholds=StageThresholds(
                 float(prm["clearance"]), float(prm["pre_pack_tolerance"]),
                 float(prm["base_tolerance"]), float(prm["fine_tune_tolerance"]),
@@ -854,7 +859,7 @@ class MpcNode(Node):
                                            velocities=point["velocities"],
                                            effort=point["efforts"],
                                            time_from_start=to_duration(point["time"]))
-                      for point in plan_points(plan)]
+                      for point in plan_points(plan, self.options.joint_margin)]
         self.pub_trajectory.publish(msg)
         self.trajectories_published += 1
         now = time.monotonic()
@@ -872,7 +877,8 @@ class MpcNode(Node):
         stamp = joints.stamp if joints is not None and math.isfinite(joints.stamp) else 0.0
         msg = self._trajectory(stamp)
         msg.points = [JointTrajectoryPoint(
-            positions=np.clip(q, panda.JOINT_LOWER, panda.JOINT_UPPER).tolist(),
+            positions=np.clip(q, panda.JOINT_LOWER + self.options.joint_margin,
+                              panda.JOINT_UPPER - self.options.joint_margin).tolist(),
             velocities=[0.0] * 7, effort=[0.0] * 7, time_from_start=Duration())]
         self.pub_trajectory.publish(msg)
         self.holds_published += 1

@@ -80,3 +80,22 @@ def test_a_turn_with_plans_a_tenth_of_a_second_late_stays_within_the_velocity_li
                                                       on_cycle=on_cycle)
     assert result.outcome == "success", result
     assert np.all(peak < panda.VELOCITY_LIMITS), peak / panda.VELOCITY_LIMITS
+
+
+def test_plans_are_sent_joint_margin_inside_the_joint_limits():
+    from packitin_mpc.controller import Plan, plan_points
+
+    q = np.tile(JOINT_MID, (3, 1))
+    q[1] = panda.JOINT_UPPER + 0.5   # beyond every upper limit
+    q[2] = panda.JOINT_LOWER - 0.01  # just below every lower one
+    plan = Plan(0.0, np.array([0.0, 0.006, 0.012]), q, np.zeros((3, 7)), np.zeros((3, 7)),
+                "INSERT", None, np.zeros(3))
+    margin = MPCOptions().joint_margin
+    assert margin > 0.02  # wider than the franka bridge's default commands.position_margin
+    points = plan_points(plan, margin)
+    np.testing.assert_allclose(points[0]["positions"], JOINT_MID)  # inside: as planned
+    np.testing.assert_allclose(points[1]["positions"], panda.JOINT_UPPER - margin)
+    np.testing.assert_allclose(points[2]["positions"], panda.JOINT_LOWER + margin)
+    from packitin_franka_bridge.commands import CheckConfig
+
+    assert CheckConfig().position_margin < margin

@@ -38,8 +38,8 @@ franka_bridge:
       zero_final_velocity: true    # a plan's last point at rest (the controller's default
                                    # allow_nonzero_velocity_at_trajectory_end: false)
       max_plan_jump: 0.1           # rad a new plan may be from the running plan now
-      position_margin: 0.02        # rad kept clear of the joint limits (the MPC sends
-                                   # plans joint_margin, 0.03, inside them)
+      position_margin: 0.0         # rad kept clear of the joint limits (with a margin, set
+                                   # the MPC's joint_margin wider, e.g. 0.02 and 0.03)
       step_velocity_tolerance: 1.2 # x the velocity limits, implied by successive points
       timeout: 0.25                # s without a new plan while one runs: stop
       state_timeout: 0.1           # s without franka joint states: refuse commands

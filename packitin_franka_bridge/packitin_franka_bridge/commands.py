@@ -203,8 +203,8 @@ class CheckConfig:
     max_start_error: float = 0.2     # rad between the plan now and the measured joints
     max_hold_jump: float = 0.05      # rad a one-point plan (a hold) may be from the joints
     max_plan_jump: float = 0.1       # rad between a plan now and the running plan now
-    position_margin: float = 0.02    # rad kept clear of the joint limits (the MPC's
-                                     # joint_margin is wider)
+    position_margin: float = 0.0     # rad kept clear of the joint limits (set the MPC's
+                                     # joint_margin wider)
     step_velocity_tolerance: float = 1.2  # x the velocity limit, implied by successive points
     includes_gravity: bool = False   # the producer's efforts include gravity: remove it
     max_points: int = 10000

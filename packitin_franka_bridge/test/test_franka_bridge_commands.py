@@ -200,9 +200,9 @@ def test_position_margin_keeps_plans_off_the_limits():
     q = HOME.copy()
     q[6] = panda.JOINT_UPPER[6] - 0.01
     points = plan_points(q0=q, velocity=0.0)
-    check(points, q=q, config=CheckConfig(position_margin=0.0))
-    with pytest.raises(BridgeInputError, match="joint limits"):  # the default margin, 0.02
-        check(points, q=q)
+    check(points, q=q)
+    with pytest.raises(BridgeInputError, match="joint limits"):
+        check(points, q=q, config=CheckConfig(position_margin=0.02))
 
 
 def test_a_stop_of_a_moving_arm_slows_every_joint_to_rest_then_holds():

@@ -14,7 +14,7 @@ mpc:
     path_feedforward: 0.0          # their plans' efforts add this times the search's push
                                    # along the path (0 = off)
     predict_delay: 0.0             # s: plan from the state predicted for when the plan acts
-    joint_margin: 0.03             # rad inside the joint limits that plans are sent
+    joint_margin: 0.0              # rad inside the joint limits that plans are sent (robot: 0.03)
                                    # (real time; 0 = from the measured state, as in lockstep)
     held_mode: suction             # how the tool holds the object (as the hardware's): suction
                                    # can let go, so a stalled INSERT's retries keep INSERT's

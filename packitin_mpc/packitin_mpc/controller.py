@@ -67,8 +67,9 @@ class MPCOptions:
     # this (rad) of them.
     reference_tolerance: float = 0.05
     # rad: plans are sent this far inside the joint limits, beyond the robot-side margin (the
-    # franka bridge's commands.position_margin) so that what is sent is never refused for it.
-    joint_margin: float = 0.03
+    # franka bridge's commands.position_margin) so that what is sent is never refused for it
+    # (0: onto the limits; 0.03 beside a 0.02 margin is not the default yet, experiments.md).
+    joint_margin: float = 0.0
 
 
 @dataclass

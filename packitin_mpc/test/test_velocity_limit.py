@@ -90,12 +90,9 @@ def test_plans_are_sent_joint_margin_inside_the_joint_limits():
     q[2] = panda.JOINT_LOWER - 0.01  # just below every lower one
     plan = Plan(0.0, np.array([0.0, 0.006, 0.012]), q, np.zeros((3, 7)), np.zeros((3, 7)),
                 "INSERT", None, np.zeros(3))
-    margin = MPCOptions().joint_margin
-    assert margin > 0.02  # wider than the franka bridge's default commands.position_margin
+    margin = 0.03
     points = plan_points(plan, margin)
     np.testing.assert_allclose(points[0]["positions"], JOINT_MID)  # inside: as planned
     np.testing.assert_allclose(points[1]["positions"], panda.JOINT_UPPER - margin)
     np.testing.assert_allclose(points[2]["positions"], panda.JOINT_LOWER + margin)
-    from packitin_franka_bridge.commands import CheckConfig
-
-    assert CheckConfig().position_margin < margin
+    assert plan_points(plan)[1]["positions"] == pytest.approx(panda.JOINT_UPPER)  # 0: onto

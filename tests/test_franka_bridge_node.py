@@ -209,6 +209,13 @@ def setup(in_process_graph):
     return in_process_graph, franka, ours
 
 
+def wait_ready(graph, bridge, ours) -> None:
+    """Joint states and a fresh wrench reached the bridge: a plan sent before its first wrench
+    is refused as stale (the force limit is on), and the tests that send one mean it to pass."""
+    ours.wait("/joint_states")
+    graph.wait_for(lambda: not bridge._wrench_stale(), 10.0, "the bridge's first wrench")
+
+
 def wait_trajectories(graph, franka, count, what):
     graph.wait_for(lambda: len(franka.trajectories) >= count, 10.0, what)
     return franka.trajectories[count - 1]
@@ -255,7 +262,7 @@ def test_commands_are_forwarded_checked_and_stopped(setup):
     graph, franka, ours = setup
     bridge = start_bridge(graph)
     ours.robot_clock = bridge._robot_now
-    ours.wait("/joint_states")
+    wait_ready(graph, bridge, ours)
     points = plan()
     ours.send(points)
     sent = wait_trajectories(graph, franka, 1, "the forwarded plan")
@@ -329,7 +336,7 @@ def test_the_controller_accepts_every_command_and_the_arm_follows_the_plan(
     bridge = start_bridge(graph, **{"commands.send_effort": send_effort,
                                     "commands.timeout": 0.5})
     ours.robot_clock = bridge._robot_now
-    ours.wait("/joint_states")
+    wait_ready(graph, bridge, ours)
     points = plan(n=9, dt=0.25, velocity=0.2)  # joint 1 on by 0.4 rad in 2 s
     ours.send(points)
     sent = wait_trajectories(graph, franka, 1, "the forwarded plan")
@@ -351,7 +358,7 @@ def test_a_plan_the_controller_refuses_leaves_the_arm_and_the_stop_after_it_sett
     ours = Graph(graph)
     bridge = start_bridge(graph)  # sends them (commands.send_effort: true)
     ours.robot_clock = bridge._robot_now
-    ours.wait("/joint_states")
+    wait_ready(graph, bridge, ours)
     ours.send(plan())
     wait_trajectories(graph, franka, 1, "the forwarded plan")
     graph.wait_for(lambda: franka.controller.refused, 5.0, "the controller's refusal")
@@ -434,7 +441,7 @@ def test_dry_run_sends_nothing(setup):
     graph, franka, ours = setup
     bridge = start_bridge(graph, dry_run=True)
     ours.robot_clock = bridge._robot_now
-    ours.wait("/joint_states")
+    wait_ready(graph, bridge, ours)
     ours.send(plan())
     bad = [(t, q, qd, tau + 100.0) for t, q, qd, tau in plan()]
     ours.send(bad)

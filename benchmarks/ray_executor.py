@@ -19,6 +19,7 @@ graph with the venv's Python.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import queue
 import shutil
@@ -33,7 +34,6 @@ from trial_worker import Trial, Worker, WorkerSettings
 import ros_isolation
 
 REPO = Path(__file__).resolve().parent.parent
-STOP_GRACE = 5.0  # s between the task's stop and a forced end once Ctrl-C came twice
 
 
 def run_workers(batches: list[list[Trial]], settings: WorkerSettings, on_done,
@@ -50,8 +50,6 @@ def run_workers(batches: list[list[Trial]], settings: WorkerSettings, on_done,
         "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
         "RAY_USAGE_STATS_ENABLED": "0",
     }
-    import logging
-
     ray.init(address=address or None, include_dashboard=False, log_to_driver=False,
              logging_level=logging.WARNING, runtime_env={"env_vars": env_vars},
              **({} if address else {"num_cpus": os.cpu_count()}))

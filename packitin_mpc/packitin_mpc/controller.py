@@ -320,11 +320,15 @@ class PackingMPC:
         return Plan(measured.time + ahead * dt, times, q, qd, efforts, stage, stats, held)
 
 
+def inside_joint_limits(q: np.ndarray, joint_margin: float = 0.0) -> np.ndarray:
+    """Joint positions clipped to joint_margin (rad) inside the joint limits."""
+    return np.clip(q, panda.JOINT_LOWER + joint_margin, panda.JOINT_UPPER - joint_margin)
+
+
 def plan_points(plan: Plan, joint_margin: float = 0.0) -> list[dict]:
     """The plan as trajectory points, joint_margin (rad) inside the joint limits and inside the
     velocity and torque limits."""
-    positions = np.clip(plan.positions, panda.JOINT_LOWER + joint_margin,
-                        panda.JOINT_UPPER - joint_margin)
+    positions = inside_joint_limits(plan.positions, joint_margin)
     velocities = np.clip(plan.velocities, -panda.VELOCITY_LIMITS, panda.VELOCITY_LIMITS)
     efforts = np.clip(plan.efforts, -panda.TORQUE_LIMITS, panda.TORQUE_LIMITS)
     return [dict(time=float(t), positions=positions[i].tolist(),

@@ -95,6 +95,7 @@ from packitin_mpc.controller import (
     MPCOptions,
     PackingMPC,
     Plan,
+    inside_joint_limits,
     plan_points,
 )
 from packitin_mpc.costs import load_weights
@@ -877,8 +878,7 @@ class MpcNode(Node):
         stamp = joints.stamp if joints is not None and math.isfinite(joints.stamp) else 0.0
         msg = self._trajectory(stamp)
         msg.points = [JointTrajectoryPoint(
-            positions=np.clip(q, panda.JOINT_LOWER + self.options.joint_margin,
-                              panda.JOINT_UPPER - self.options.joint_margin).tolist(),
+            positions=inside_joint_limits(q, self.options.joint_margin).tolist(),
             velocities=[0.0] * 7, effort=[0.0] * 7, time_from_start=Duration())]
         self.pub_trajectory.publish(msg)
         self.holds_published += 1

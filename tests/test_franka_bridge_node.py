@@ -191,11 +191,13 @@ def plan(n=5, dt=0.25, velocity=0.2):
 def start_bridge(graph, **overrides):
     # Plan age and lead bounds wide enough for this process's executor under CI load (plans
     # were seen arriving 0.6 s after they were sent; the bounds themselves are unit-tested in
-    # test_franka_bridge_commands.py), and a command timeout longer than the 1 s plans, so that
-    # only the test that waits for it sees its stop.
+    # test_franka_bridge_commands.py), a state timeout above the executor's stalls (after one,
+    # a plan was handled before the wrench of the same tick: refused as stale_wrench), and a
+    # command timeout longer than the 1 s plans, so that only the test that waits for it sees
+    # its stop.
     settings = {"dry_run": False, "joint_prefix": "fr3_", "commands.effort_includes_gravity": True,
                 "commands.max_plan_age": 2.0, "commands.max_future": 0.5,
-                "commands.state_timeout": 0.5, "commands.timeout": 2.0,
+                "commands.state_timeout": 1.0, "commands.timeout": 2.0,
                 "pose_topics.bodies": list(BODIES), "safety.force_limit": 20.0,
                 "pump.held_object": "passata", **overrides}
     return graph.add(FrankaBridgeNode(context=graph.context, parameter_overrides=[

@@ -39,8 +39,21 @@ def test_bootstrap_names_the_missing_python_in_one_line(tmp_path):
     assert not (checkout / ".venv").exists()
 
 
+def test_colcon_finds_every_package_with_its_build_type():
+    venv_bin = Path(sys.executable).parent
+    result = subprocess.run([str(venv_bin / "colcon"), "--log-base", os.devnull, "list",
+                             "--base-paths", str(REPO)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    found = dict(line.split("\t")[::2] for line in result.stdout.splitlines())
+    assert found == {p: "(ros.ament_cmake)" if p == "packitin_msgs" else "(ros.ament_python)"
+                     for p in PACKAGES}
+
+
 @pytest.mark.slow
-def test_colcon_builds_the_whole_workspace(tmp_path):
+def test_colcon_builds_the_workspace_on_the_bootstrapped_interfaces(tmp_path):
+    """colcon builds the Python packages against the interfaces the bootstrap built and
+    installed into the venv (the same CMake build colcon would run for packitin_msgs, checked
+    on every bootstrap; rebuilt here it took two of the suite's minutes)."""
     venv_bin = Path(sys.executable).parent
     env = dict(os.environ)
     env["PATH"] = f"{venv_bin}{os.pathsep}{env['PATH']}"
@@ -48,12 +61,13 @@ def test_colcon_builds_the_whole_workspace(tmp_path):
     result = subprocess.run(
         [str(venv_bin / "colcon"), "--log-base", str(tmp_path / "log"), "build",
          "--base-paths", str(REPO), "--build-base", str(tmp_path / "build"),
-         "--install-base", str(tmp_path / "install"),
-         "--cmake-args", "-G", "Ninja", "-DBUILD_TESTING=OFF",
-         f"-DPython3_EXECUTABLE={sys.executable}"],
+         "--install-base", str(tmp_path / "install"), "--packages-ignore", "packitin_msgs"],
         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    assert f"Summary: {len(PACKAGES)} packages finished" in result.stdout
-    for package in PACKAGES:
+    python_packages = [p for p in PACKAGES if p != "packitin_msgs"]
+    assert f"Summary: {len(python_packages)} packages finished" in result.stdout
+    for package in python_packages:
         marker = tmp_path / "install" / package / "share/ament_index/resource_index/packages"
         assert (marker / package).exists(), f"{package} is not in the colcon install's ament index"
+    interfaces = Path(sys.prefix) / "share/ament_index/resource_index/packages/packitin_msgs"
+    assert interfaces.exists(), "the bootstrap did not install packitin_msgs into the venv"

@@ -16,7 +16,10 @@ less friction) to tell a robust motion from one lucky rollout.
 
 A scene counts as packed by the oracle when some pose's best motion reaches the base (centre
 within 1.5 cm of the pack height, tilt under 0.15 rad, 3 cm in x-y) in the nominal model, and
-robustly when the same motion also reaches it in every changed model. The straight descent
+robustly when the same motion also reaches it in every changed model. Each best motion is also
+replayed with the drive made more like the arm that has to follow it (`arm_variants`: the
+Panda's reflected inertia at the tip; a wrist as stiff as its joint PD), which the robust count
+leaves out. The straight descent
 (the search's first candidate) is reported beside it: what a push from above does.
 
 Prints a line per scene and a JSON summary; writes DIR/oracle.json (every scene, pose and
@@ -45,6 +48,11 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 VARIANTS = ("half_timestep", "libccd", "single_point", "low_friction")
+# The drive changed towards the arm that must follow the motion: its reflected inertia the
+# Panda's operational-space inertia at the tip over the container (6-12 kg, 0.36-0.63 kg m^2
+# about the tilt axes), or its wrist as stiff as the joint PD's (100 Nm/rad, 12 Nm torques).
+ARM_VARIANTS = {"arm_inertia": {"arm_mass": 8.0, "arm_inertia": 0.45},
+                "stiff_wrist": {"angular_stiffness": 100.0, "torque_limit": 12.0}}
 
 
 class OracleError(RuntimeError):
@@ -133,6 +141,8 @@ def variant_search(scene, settings, name: str):
     from packitin_planner.insertion import InsertionSearch, InsertionSettings
 
     base = InsertionSettings(**{**settings, "threads": 1})
+    if name in ARM_VARIANTS:
+        return InsertionSearch(scene, dataclasses.replace(base, **ARM_VARIANTS[name]))
     if name == "half_timestep":
         return InsertionSearch(scene, dataclasses.replace(base, timestep=0.5 * base.timestep))
     search = InsertionSearch(scene, base)
@@ -165,14 +175,15 @@ def run_scene(job: dict) -> dict:
     rows = []
     for r in results:
         motion = r.pop("motion")
-        variants = {}
+        variants, arm = {}, {}
         if motion.reached_base:
-            for name in VARIANTS:
+            for name in (*VARIANTS, *ARM_VARIANTS):
                 with variant_search(scene, job["settings"], name) as other:
-                    variants[name] = other.replay(poses, motion.knots, motion.knot_times,
-                                                  r["pack_pos"])["reached"]
+                    reached = other.replay(poses, motion.knots, motion.knot_times,
+                                           r["pack_pos"])["reached"]
+                (arm if name in ARM_VARIANTS else variants)[name] = reached
         rows.append({**r, "reached": motion.reached_base, "robust": motion.reached_base
-                     and all(variants.values()), "variants": variants,
+                     and all(variants.values()), "variants": variants, "arm_variants": arm,
                      "straight_reached": motion.straight_descent["reached"],
                      "straight_height": round(motion.straight_descent["height"], 4),
                      "height": round(motion.height_above_pack, 4),
@@ -193,6 +204,8 @@ def run_scene(job: dict) -> dict:
             "reached": any(r["reached"] for r in rows),
             "robust": any(r["robust"] for r in rows),
             "planner_pose_reached": rows[0]["reached"],
+            "arm_variants": {name: any(p["arm_variants"].get(name, False) for p in rows)
+                             for name in ARM_VARIANTS},
             "straight_reached": any(r["straight_reached"] for r in rows),
             "poses": rows, "wall_s": round(time.perf_counter() - wall, 1)}
 
@@ -203,6 +216,7 @@ def line(r: dict) -> str:
         mark = "robust" if p["robust"] else ("reached" if p["reached"] else "up")
         cells.append(f"pose {p['pose']}: {mark:7s} dz {100 * p['height']:5.1f} cm tilt "
                      f"{p['tilt']:4.2f} push {p['max_push']:4.0f} N "
+                     f"arm-like {''.join('+' if v else '-' for v in p['arm_variants'].values())} "
                      f"(straight dz {100 * p['straight_height']:4.1f})")
     return f"seed {r['seed']}: " + " | ".join(cells) + f"  ({r['wall_s']:.0f} s)"
 
@@ -273,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
                "robust": sum(r["robust"] for r in rows),
                "planner_pose_reached": sum(r["planner_pose_reached"] for r in rows),
                "straight_reached": sum(r["straight_reached"] for r in rows),
+               "arm_variants": {name: sum(r["arm_variants"][name] for r in rows)
+                                for name in ARM_VARIANTS},
                "settings": settings, "poses": args.poses,
                "wall_s": round(time.perf_counter() - started, 1)}
     (args.out / "oracle.json").write_text(json.dumps({"summary": summary, "scenes": rows},

@@ -35,11 +35,12 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bringup_scripts"))
+import graph  # noqa: E402
+
 import ros_isolation  # noqa: E402
 
-# What names each node's process on its command line (graph.yaml's console scripts).
-NODES = {"hardware": "packitin_hardware", "estimator": "packitin_estimator",
-         "planner": "packitin_planner", "mpc": "packitin_mpc", "recorder": "recorder.py"}
+# What names each process on its command line: the graph's console scripts, and the recorder.
+NODES = {**{spec.name: spec.executable for spec in graph.NODES}, "recorder": "recorder.py"}
 
 
 def node_processes(parent: int) -> dict[str, int]:
@@ -67,8 +68,9 @@ def node_processes(parent: int) -> dict[str, int]:
 
 
 def summarise(raw: Path, rate: int, duration: float, top: int = 10) -> dict:
-    """A py-spy raw (collapsed) profile of active samples only: the node's CPU use (in % of
-    one core, all its threads) and each function's share of it, self and total."""
+    """A py-spy raw (collapsed) profile of active samples only: its samples in % of rate x
+    duration (`cpu_percent`, all threads; load rather than CPU, see the module's notes) and
+    each function's share of them, self and total."""
     total = 0
     own, inclusive = collections.Counter(), collections.Counter()
     for line in raw.read_text().splitlines():
@@ -118,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"profile_graph: no py-spy at {args.py_spy} (pip install py-spy; --py-spy PATH)",
               file=sys.stderr)
         return 2
+    seconds = max(1, round(args.duration))  # py-spy records whole seconds
     args.out.mkdir(parents=True, exist_ok=True)
     demo = subprocess.Popen(
         [sys.executable, str(REPO / "bringup_scripts" / "demo.py"), "--realtime", "--no-video",
@@ -132,16 +135,17 @@ def main(argv: list[str] | None = None) -> int:
             found = node_processes(demo.pid)
             time.sleep(0.5)
         time.sleep(args.start)
-        window = (time.time(), time.time() + args.duration)
+        start = time.time()
+        window = (start, start + seconds)
         samplers = {name: subprocess.Popen(
             [args.py_spy, "record", "--nonblocking", "--format", "raw",
-             "--rate", str(args.rate), "--duration", str(int(round(args.duration))),
+             "--rate", str(args.rate), "--duration", str(seconds),
              "--pid", str(pid), "--output", str(args.out / f"{name}.txt")],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for name, pid in found.items()}
         for name, proc in samplers.items():
-            _, err = proc.communicate(timeout=args.duration + 60)
+            _, err = proc.communicate(timeout=seconds + 60)
             path = args.out / f"{name}.txt"
-            report[name] = (summarise(path, args.rate, args.duration) if path.exists()
+            report[name] = (summarise(path, args.rate, seconds) if path.exists()
                             else {"error": err.decode()[-300:]})
     finally:
         if demo.poll() is None:
